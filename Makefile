@@ -1,0 +1,66 @@
+# ReSteer-LCM build. `make` installs system packages (Debian/Ubuntu, as root),
+# creates .venv with the pinned Python requirements, generates LCM code and
+# builds the sim daemon. `make test` runs the tests, `make demo` the demo.
+SHELL := /bin/bash
+PY_BOOT ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+BUILD := build
+LCMGEN := $(BUILD)/lcmgen
+LCM_PREFIX = $(shell $(PY) -c 'import lcm,os;print(os.path.dirname(lcm.__file__))' 2>/dev/null)/..
+APT_PKGS := libmujoco-dev libeigen3-dev libopencv-dev libegl-dev libegl-mesa0 libgl1-mesa-dri \
+            libglib2.0-dev pkg-config g++ make iproute2 util-linux tmux
+CXXFLAGS ?= -O2 -g -Wall -Wextra -Wno-unused-parameter
+SIM := $(BUILD)/resteer-sim
+# netns wrapper: private loopback with a multicast route, so udpm traffic never leaves the host
+NETNS := unshare --net sh -c 'ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec "$$@"' sh
+
+.PHONY: all deps test demo bench clean
+all: $(SIM) $(BUILD)/.pyready
+
+deps: $(BUILD)/.apt $(VENV)/.ready
+
+$(BUILD)/.apt:
+	@mkdir -p $(BUILD)
+	@missing=$$(for p in $(APT_PKGS); do dpkg -s $$p >/dev/null 2>&1 || echo $$p; done); \
+	if [ -n "$$missing" ]; then \
+	  echo "installing system packages: $$missing" >&2; \
+	  if [ "$$(id -u)" = 0 ]; then SUDO=; else SUDO=sudo; fi; \
+	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq --no-install-recommends $$missing >/dev/null; \
+	fi
+	@touch $@
+
+$(VENV)/.ready: requirements.txt $(BUILD)/.apt
+	test -x $(PY) || $(PY_BOOT) -m venv $(VENV)
+	$(PY) -m pip install -q --disable-pip-version-check -r requirements.txt
+	@touch $@
+
+# generated LCM code (C++ headers + python package `resteer`), and a .pth so tools import it
+$(BUILD)/.lcmgen: $(VENV)/.ready $(wildcard lcmtypes/*.lcm)
+	rm -rf $(LCMGEN) && mkdir -p $(LCMGEN)/cpp $(LCMGEN)/python
+	$(VENV)/bin/lcm-gen -x --cpp-hpath $(LCMGEN)/cpp lcmtypes/*.lcm
+	$(VENV)/bin/lcm-gen -p --ppath $(LCMGEN)/python lcmtypes/*.lcm
+	@touch $@
+
+$(BUILD)/.pyready: $(BUILD)/.lcmgen
+	printf '%s\n%s\n' "$(CURDIR)/$(LCMGEN)/python" "$(CURDIR)/tools" > \
+	  $$($(PY) -c 'import sysconfig;print(sysconfig.get_paths()["purelib"])')/resteer_lcm.pth
+	@touch $@
+
+$(SIM): sim/resteer_sim.cc $(wildcard sim/*.h) $(BUILD)/.lcmgen $(BUILD)/.apt
+	$(CXX) -std=c++17 $(CXXFLAGS) -I$(LCMGEN)/cpp -I$(LCM_PREFIX)/include -I/usr/include/eigen3 \
+	  $$(pkg-config --cflags opencv4) sim/resteer_sim.cc -o $@ \
+	  -L$(LCM_PREFIX)/lib -Wl,-rpath,$(abspath $(LCM_PREFIX)/lib) -llcm -lmujoco \
+	  -lopencv_imgcodecs -lopencv_core -lEGL -lpthread
+
+test: all
+	$(NETNS) $(PY) -m pytest -q tests
+
+demo: all
+	$(NETNS) $(PY) tools/demo.py
+
+bench: all
+	$(NETNS) $(PY) bench/sim_throughput.py
+
+clean:
+	rm -rf $(BUILD)

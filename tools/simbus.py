@@ -1,0 +1,239 @@
+"""Shared LCM plumbing: channel names, safe decoding, and a small sim client.
+
+    from simbus import Bus, SimClient
+    bus = Bus("udpm://239.255.76.67:7667?ttl=0")
+    sim = SimClient(bus, sim_id)          # or SimClient.discover(bus)
+    obs = sim.reset(env=0, seed=3, instruction="put the bowl on the plate")
+    while not obs.episode_over:
+        obs = sim.act(obs, [[0, 0, 0, 0, 0, 0, -1]] * 5)
+
+Everything is single-threaded: messages are handled inside the waiting calls.
+"""
+from __future__ import annotations
+
+import itertools
+import select
+import sys
+import time
+from dataclasses import dataclass, field
+
+import lcm
+import numpy as np
+
+from resteer import (action_chunk_t, event_t, image_t, instruction_t, observation_t,
+                     physics_state_t, sim_command_t, sim_info_t)
+
+# channel -> type (docs/messages.md); logs store no types, this table is the contract
+OBS = "RESTEER_OBS"
+ACTION = "RESTEER_ACTION"
+INSTRUCTION = "RESTEER_INSTRUCTION"
+SIM_CMD = "RESTEER_SIM_CMD"
+SIM_INFO = "RESTEER_SIM_INFO"
+EVENT = "RESTEER_EVENT"
+SAMPLE_REQUEST = "RESTEER_SAMPLE_REQUEST"
+SAMPLE_REPLY = "RESTEER_SAMPLE_REPLY"
+IMAGE_PREFIX = "RESTEER_IMAGE_"
+CHANNEL_TYPES = {OBS: observation_t, ACTION: action_chunk_t, INSTRUCTION: instruction_t,
+                 SIM_CMD: sim_command_t, SIM_INFO: sim_info_t, EVENT: event_t}
+
+
+def channel_type(channel: str):
+    """The LCM type carried by a channel, or None if it is not one of ours."""
+    if channel.startswith(IMAGE_PREFIX):
+        return image_t
+    if channel in (SAMPLE_REQUEST, SAMPLE_REPLY):
+        from resteer import action_sample_reply_t, action_sample_request_t
+        return action_sample_request_t if channel == SAMPLE_REQUEST else action_sample_reply_t
+    return CHANNEL_TYPES.get(channel)
+
+
+def now_us() -> int:
+    return int(time.time() * 1e6)
+
+
+class Bus:
+    """An LCM handle whose subscriptions decode by type and count (not raise) bad messages."""
+
+    def __init__(self, url: str = ""):
+        self.lc = lcm.LCM(url) if url else lcm.LCM()
+        self.decode_errors = 0
+
+    def subscribe(self, channel: str, lcm_type, handler, queue_capacity: int = 10000):
+        def raw(ch, data):
+            try:
+                msg = lcm_type.decode(data)
+            except Exception as e:  # wrong type or truncated: say so once per message, go on
+                self.decode_errors += 1
+                print(f"warning: {ch}: cannot decode {len(data)} bytes as {lcm_type.__name__}: {e}",
+                      file=sys.stderr)
+                return
+            handler(ch, msg)
+        sub = self.lc.subscribe(channel, raw)
+        sub.set_queue_capacity(queue_capacity)
+        return sub
+
+    def publish(self, channel: str, msg) -> None:
+        self.lc.publish(channel, msg.encode())
+
+    def handle(self, timeout_s: float) -> bool:
+        """Handle at most one message, waiting up to timeout_s. True if one was handled."""
+        r, _, _ = select.select([self.lc.fileno()], [], [], max(timeout_s, 0.0))
+        if r:
+            self.lc.handle()
+            return True
+        return False
+
+
+def obs_dict(o) -> dict:
+    """The observation fields a scripted driver needs, as numpy (world frame)."""
+    return {
+        "eef_pos": np.array(o.eef_pos), "eef_quat": np.array(o.eef_quat),
+        "gripper_opening_m": o.gripper_opening_m,
+        "objects": {n: np.array(p) for n, p in zip(o.object_names, o.object_pose)},
+        "fixtures": {n: np.array(p[:3]) for n, p in zip(o.fixture_names, o.fixture_pose)},
+        "joints": dict(zip(o.fixture_joint_names, o.fixture_joint_pos)),
+        "step": o.step, "instruction": o.instruction,
+    }
+
+
+def state_of(o) -> physics_state_t:
+    """The physics state carried by an observation (for set-state)."""
+    return o.state
+
+
+class SimError(RuntimeError):
+    pass
+
+
+@dataclass
+class SimClient:
+    """Drives the envs of one sim daemon through the bus (lock-step)."""
+    bus: Bus
+    sim_id: str
+    timeout_s: float = 10.0
+    obs: dict = field(default_factory=dict)          # env -> latest observation
+    events: list = field(default_factory=list)       # every event of this sim, in order
+    info: object = None
+    _ids: itertools.count = field(default_factory=lambda: itertools.count(1))
+
+    def __post_init__(self):
+        self.bus.subscribe(OBS, observation_t, self._on_obs)
+        self.bus.subscribe(EVENT, event_t, self._on_event)
+        self.bus.subscribe(SIM_INFO, sim_info_t, self._on_info)
+
+    @staticmethod
+    def discover(bus: Bus, timeout_s: float = 10.0) -> "SimClient":
+        found = []
+        sub = bus.subscribe(SIM_INFO, sim_info_t, lambda ch, m: found.append(m))
+        t_end = time.time() + timeout_s
+        while not found and time.time() < t_end:
+            bus.handle(0.1)
+        bus.lc.unsubscribe(sub)
+        if not found:
+            raise SimError(f"no sim daemon on the bus within {timeout_s} s")
+        client = SimClient(bus, found[0].sim_id)
+        client.info = found[0]
+        return client
+
+    def _on_obs(self, ch, o):
+        if o.sim_id == self.sim_id:
+            self.obs[o.env_id] = o
+
+    def _on_event(self, ch, e):
+        if e.sim_id == self.sim_id:
+            self.events.append(e)
+
+    def _on_info(self, ch, i):
+        if i.sim_id == self.sim_id:
+            self.info = i
+
+    def wait(self, pred, what: str, timeout_s: float | None = None):
+        t_end = time.time() + (timeout_s or self.timeout_s)
+        while True:
+            r = pred()
+            if r:
+                return r
+            if time.time() > t_end:
+                raise SimError(f"timed out waiting for {what}")
+            self.bus.handle(0.05)
+
+    def wait_info(self):
+        return self.wait(lambda: self.info, "sim info")
+
+    def command(self, command: int, env: int = 0, **fields) -> int:
+        c = sim_command_t()
+        c.utime = now_us()
+        c.sim_id = self.sim_id
+        c.env_id = env
+        c.request_id = next(self._ids) + 1000 * env
+        c.command = command
+        c.episode_id = fields.pop("episode_id", c.request_id)
+        c.state = fields.pop("state", physics_state_t())
+        for k, v in fields.items():
+            setattr(c, k, v)
+        self.bus.publish(SIM_CMD, c)
+        return c.request_id
+
+    def _answer(self, req: int, types) -> event_t:
+        def find():
+            for e in self.events:
+                if e.request_id == req and e.type in types + (event_t.REJECTED_INPUT,):
+                    return e
+        e = self.wait(find, f"answer to request {req}")
+        if e.type == event_t.REJECTED_INPUT:
+            raise SimError(e.message)
+        return e
+
+    def _first_obs(self, env: int, episode: int, step: int):
+        return self.wait(lambda: (o := self.obs.get(env)) is not None and o.episode_id == episode
+                         and o.step == step and o, f"observation of env {env} step {step}")
+
+    def reset(self, env: int, seed: int, instruction: str, step_limit: int = 300,
+              warmup_steps: int = 10, stop_on_success: str = "", episode_id: int | None = None):
+        """Start an episode from a random layout; returns the step-0 observation."""
+        episode = episode_id if episode_id is not None else seed
+        req = self.command(sim_command_t.RESET, env, episode_id=episode, layout_seed=seed,
+                           instruction=instruction, step_limit=step_limit,
+                           warmup_steps=warmup_steps, stop_on_success=stop_on_success)
+        self._answer(req, (event_t.EPISODE_START,))
+        return self._first_obs(env, episode, 0)
+
+    def set_state(self, env: int, state, step: int, instruction: str, step_limit: int = 300,
+                  stop_on_success: str = "", episode_id: int = 0):
+        """Start an episode from a saved physics state; returns its first observation."""
+        req = self.command(sim_command_t.SET_STATE, env, episode_id=episode_id, state=state,
+                           step=step, instruction=instruction, step_limit=step_limit,
+                           stop_on_success=stop_on_success)
+        self._answer(req, (event_t.STATE_SET,))
+        return self._first_obs(env, episode_id, step)
+
+    def send_chunk(self, o, actions, n_execute: int | None = None) -> None:
+        a = action_chunk_t()
+        a.utime = now_us()
+        a.sim_id, a.env_id, a.episode_id, a.obs_step = o.sim_id, o.env_id, o.episode_id, o.step
+        a.instruction = o.instruction
+        a.action_space = action_chunk_t.EEF_DELTA
+        acts = np.asarray(actions, dtype=np.float32).reshape(-1, 7)
+        a.horizon, a.dim = acts.shape
+        a.actions = acts.tolist()
+        a.n_execute = n_execute or a.horizon
+        self.bus.publish(ACTION, a)
+
+    def act(self, o, actions, n_execute: int | None = None):
+        """Send a chunk answering o and wait until the env has executed it (queue empty again)."""
+        self.send_chunk(o, actions, n_execute)
+        env, ep = o.env_id, o.episode_id
+        return self.wait(lambda: (n := self.obs.get(env)) is not None and n.episode_id == ep
+                         and n.step > o.step and (n.queued_actions == 0 or n.episode_over) and n,
+                         f"env {env} to execute the chunk for step {o.step}")
+
+    def instruct(self, text: str, env: int = -1, apply_at_step: int = -1, episode_id: int = -1,
+                 source: int = instruction_t.OPERATOR) -> None:
+        m = instruction_t()
+        m.utime = now_us()
+        m.sim_id, m.env_id, m.episode_id = self.sim_id, env, episode_id
+        m.text, m.apply_at_step, m.source = text, apply_at_step, source
+        self.bus.publish(INSTRUCTION, m)
+
+    def shutdown(self) -> None:
+        self.command(sim_command_t.SHUTDOWN, -1)
