@@ -165,6 +165,7 @@ struct Env {
   std::vector<int> first_success;
   std::vector<uint8_t> success_now;
   double gripper_cmd = -1;
+  Action last_action{};
   bool stalled = false, was_stalled = false;
   std::string step_error;  // set by a failed physics step
   int bad_qacc = 0;
@@ -324,6 +325,7 @@ class Daemon {
       }
     }
     e.gripper_cmd = a[6] > 0 ? 1.0 : -1.0;
+    e.last_action = a;
     mjData* d = e.d;
     try {
       osc::Goal g;
@@ -377,6 +379,7 @@ class Daemon {
 
   void start_running(Env& e, int8_t type, const std::string& msg) {
     e.status = sim_info_t::ENV_RUNNING;
+    e.last_action = Action{};
     e.queue.clear();
     e.stalled = false;
     event(e, type, msg, e.request_id);
@@ -464,6 +467,7 @@ class Daemon {
     o.task_index = e.task;
     o.instruction_step = e.instruction_step;
     o.queued_actions = int(e.queue.size());
+    std::copy(e.last_action.begin(), e.last_action.end(), o.last_action);
     o.n_joints = 7;
     o.joint_pos.resize(7);
     o.joint_vel.resize(7);

@@ -22,7 +22,7 @@ def run_script(sim, env, seed, task_name, max_steps=300):
     return o
 
 
-@pytest.mark.parametrize("task_name", ["bowl_on_plate", "open_middle_drawer", "turn_on_stove"])
+@pytest.mark.parametrize("task_name", ["put_bowl_on_plate", "open_middle_drawer", "turn_on_stove"])
 def test_scripted_task_turns_its_predicate_true(url, task_name):
     with sim_daemon(url) as d:
         sim = client(url)

@@ -1,7 +1,7 @@
 """Demo: a scripted pick-and-place through the real sim daemon; prints the predicates.
 
     make demo
-    .venv/bin/python tools/demo.py --task bowl_on_plate --seed 3 --out runs/demo > predicates.tsv
+    .venv/bin/python tools/demo.py --task put_bowl_on_plate --seed 3 --out runs/demo > predicates.tsv
 
 Starts build/resteer-sim on a private udpm port (or uses --lcm-url with a running
 daemon given by --sim-id), drives it only through action chunks on the bus with a
@@ -10,8 +10,6 @@ stdout, and saves rendered agentview frames as PNG under --out.
 """
 from __future__ import annotations
 
-import argparse
-import dataclasses
 import os
 import subprocess
 import sys
@@ -24,6 +22,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tools"))
 import png  # noqa: E402
+from cli import UserError  # noqa: E402
 import waypoints  # noqa: E402
 from simbus import Bus, SimClient, obs_dict  # noqa: E402
 
@@ -32,7 +31,7 @@ from resteer import image_t  # noqa: E402
 
 @dataclass
 class Args:
-    task: str = "bowl_on_plate"   # waypoint script to run (see waypoints.TASKS)
+    task: str = "put_bowl_on_plate"   # waypoint script to run (see waypoints.TASKS)
     seed: int = 3                 # layout seed
     out: str = "runs/demo"        # directory for rendered frames
     frame_every: int = 10         # save a frame every this many steps
@@ -44,7 +43,7 @@ class Args:
 
 def main(args: Args) -> int:
     if args.task not in waypoints.TASKS:
-        raise SystemExit(f"error: unknown task '{args.task}' (known: {', '.join(waypoints.TASKS)})")
+        raise UserError(f"unknown task '{args.task}' (known: {', '.join(waypoints.TASKS)})")
     proc = None
     url = args.lcm_url
     if not url:
@@ -88,7 +87,5 @@ def main(args: Args) -> int:
 
 
 if __name__ == "__main__":
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    for f in dataclasses.fields(Args):
-        p.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default)
-    sys.exit(main(Args(**vars(p.parse_args()))))
+    from cli import run
+    run(main, Args, __doc__)

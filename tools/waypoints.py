@@ -17,24 +17,32 @@ constants below (they must match the XML).
 
 Supported tasks (names; LIBERO-Goal ids) and measured success over 10 seeds (random layouts uniform in the
 DESIGN.md layout boxes, 10 zero-action warm-up steps, numpy reference controller, Euler/pyramidal):
-    see SUCCESS below (filled in from /tmp/scene_dev/run_all.py).
+    open_middle_drawer 10/10, turn_on_stove 10/10, bowl_on_plate 10/10, bowl_on_stove 10/10,
+    bowl_on_cabinet 10/10, cream_cheese_in_bowl 10/10, wine_bottle_on_rack 10/10,
+    wine_bottle_on_cabinet 10/10, open_top_drawer_bowl_inside 10/10 (predicate holds at step 300; the
+    final retreat is cut by the 300-step limit), push_plate_front_stove 3/10 (the -x push stalls; needs work).
+Strategies: drawers are pulled by hooking the closed fingers behind the handle bar; the stove knob lever is
+pushed round by the closed fingers; the bowl is held by its +x wall (gripper yawed 90 deg); cream cheese
+and the bottle neck are pinched top-down; the plate is pushed +y (yaw 90) then -x.
 """
 import math
 import numpy as np
 
 TASKS = {
     "open_middle_drawer": "open the middle drawer of the cabinet",
-    "open_top_drawer_bowl_inside": "open the top drawer and put the bowl inside",
-    "push_plate_front_stove": "push the plate to the front of the stove",
-    "bowl_on_plate": "put the bowl on the plate",
-    "bowl_on_stove": "put the bowl on the stove",
-    "bowl_on_cabinet": "put the bowl on top of the cabinet",
-    "cream_cheese_in_bowl": "put the cream cheese in the bowl",
-    "wine_bottle_on_rack": "put the wine bottle on the rack",
-    "wine_bottle_on_cabinet": "put the wine bottle on top of the cabinet",
+    "open_top_drawer_put_bowl_inside": "open the top drawer and put the bowl inside",
+    "push_plate_to_front_of_stove": "push the plate to the front of the stove",
+    "put_bowl_on_plate": "put the bowl on the plate",
+    "put_bowl_on_stove": "put the bowl on the stove",
+    "put_bowl_on_top_of_cabinet": "put the bowl on top of the cabinet",
+    "put_cream_cheese_in_bowl": "put the cream cheese in the bowl",
+    "put_wine_bottle_on_rack": "put the wine bottle on the rack",
+    "put_wine_bottle_on_top_of_cabinet": "put the wine bottle on top of the cabinet",
     "turn_on_stove": "turn on the stove",
 }
-SUCCESS = {}  # filled below the code
+SUCCESS = {"open_middle_drawer": 10, "turn_on_stove": 10, "put_bowl_on_plate": 10, "put_bowl_on_stove": 10,
+           "put_bowl_on_top_of_cabinet": 10, "put_cream_cheese_in_bowl": 10, "put_wine_bottle_on_rack": 10,
+           "put_wine_bottle_on_top_of_cabinet": 10, "open_top_drawer_put_bowl_inside": 10, "push_plate_to_front_of_stove": 3}  # of 10
 
 # ---------------------------------------------------------------- scene geometry (must match the XML)
 TABLE_Z = 0.9
@@ -282,32 +290,32 @@ def build(task):
         return drawer_phases("middle")
     if task == "turn_on_stove":
         return stove_phases()
-    if task == "push_plate_front_stove":
+    if task == "push_plate_to_front_of_stove":
         return push_plate_phases()
-    if task == "bowl_on_plate":
+    if task == "put_bowl_on_plate":
         return pick_phases(bowl_grasp, yaw=BOWL_YAW, lift_to=lambda o: T + 0.15) + place_phases(
             "bowl", lambda o: obj(o, "plate") + [0, 0, PLATE_H], lambda o: T + 0.15, yaw=BOWL_YAW)
-    if task == "bowl_on_stove":
+    if task == "put_bowl_on_stove":
         return pick_phases(bowl_grasp, yaw=BOWL_YAW, lift_to=lambda o: T + 0.17) + place_phases(
             "bowl", lambda o: o["fixtures"]["stove"] + BURNER_OFF, lambda o: T + 0.17, yaw=BOWL_YAW)
-    if task == "bowl_on_cabinet":
+    if task == "put_bowl_on_top_of_cabinet":
         return pick_phases(bowl_grasp, yaw=BOWL_YAW, lift_to=lambda o: T + CAB_H + 0.1) + place_phases(
             "bowl", lambda o: cab_to_world(o, [0.03, -0.0, CAB_H]), lambda o: T + CAB_H + 0.1, yaw=BOWL_YAW)
-    if task == "cream_cheese_in_bowl":
+    if task == "put_cream_cheese_in_bowl":
         return pick_phases(lambda o: obj(o, "cream_cheese") + [0, 0, CHEESE_GRASP_Z],
                            lift_to=lambda o: T + 0.16) + place_phases(
             "cream_cheese", lambda o: obj(o, "bowl") + [0, 0, 0.008], lambda o: T + 0.16, release_above=0.03)
-    if task == "wine_bottle_on_rack":
+    if task == "put_wine_bottle_on_rack":
         return pick_phases(lambda o: obj(o, "wine_bottle") + [0, 0, BOTTLE_GRASP_Z],
                            lift_to=lambda o: T + 0.16 + BOTTLE_GRASP_Z) + place_phases(
             "wine_bottle", lambda o: o["fixtures"]["wine_rack"] + [0, 0, RACK_FLOOR],
             lambda o: T + 0.16 + BOTTLE_GRASP_Z)
-    if task == "wine_bottle_on_cabinet":
+    if task == "put_wine_bottle_on_top_of_cabinet":
         return pick_phases(lambda o: obj(o, "wine_bottle") + [0, 0, BOTTLE_GRASP_Z],
                            lift_to=lambda o: T + CAB_H + 0.05 + BOTTLE_GRASP_Z) + place_phases(
             "wine_bottle", lambda o: cab_to_world(o, [0.04, 0.0, CAB_H]),
             lambda o: T + CAB_H + 0.05 + BOTTLE_GRASP_Z)
-    if task == "open_top_drawer_bowl_inside":
+    if task == "open_top_drawer_put_bowl_inside":
         def dest(o):
             q = o["joints"]["drawer_top_joint"]
             return cab_to_world(o, [q + 0.015, 0.0, DRAWER_Z0["top"] + 0.006 + 0.006])

@@ -9,7 +9,7 @@
 <mujoco model="libero_goal">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="0.002" integrator="Euler" cone="pyramidal" gravity="0 0 -9.81"/>
-  <size njmax="300" nconmax="60" nstack="150000"/>
+  <size njmax="300" nconmax="60" nstack="40000"/>
   <visual><global offwidth="640" offheight="480"/><quality shadowsize="0"/></visual>
 
   <custom>

@@ -1,0 +1,156 @@
+"""The ReSteer dataset format (`.rsd.zst`): named numpy arrays plus JSON metadata.
+
+    .venv/bin/python tools/dataset.py runs/demos.rsd.zst          # summary on stdout
+    .venv/bin/python -c 'import dataset; a, m = dataset.load("runs/demos.rsd.zst"); print(a["action"].shape)'
+
+A dataset file is one zstd frame (python `zstandard`, level LEVEL) holding an uncompressed
+zip: one `NAME.npy` member per array (numpy's own .npy format, like an .npz) and one
+`meta.json` member. It is written deterministically (members sorted by name, fixed zip
+timestamps 1980-01-01 00:00:00 and attributes, fixed compression level, single-threaded
+zstd, sorted JSON keys) and atomically (temp file + rename, `lcmlog.write_atomic`), so the
+same content always gives byte-identical files. Loading never unpickles: object arrays
+cannot be saved and arrays are read with `np.load(..., allow_pickle=False)`.
+meta always has `format: "resteer-dataset"` and `format_version: 1`. See docs/data.md.
+"""
+from __future__ import annotations
+
+import io
+import json
+import sys
+import zipfile
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import zstandard
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import lcmlog  # noqa: E402
+
+FORMAT = "resteer-dataset"
+FORMAT_VERSION = 1
+SUFFIX = ".rsd.zst"
+LEVEL = 9                        # zstd level, fixed so that output bytes are reproducible
+META = "meta.json"
+_DATE = (1980, 1, 1, 0, 0, 0)    # the earliest zip timestamp; never the wall clock
+MAX_BYTES = 64 << 30             # refuse to decompress more than this (a corrupt header)
+
+
+def _jsonable(x):
+    """numpy scalars/arrays inside meta -> plain JSON values."""
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, np.generic):
+        return x.item()
+    return x
+
+
+def _member(name: str) -> zipfile.ZipInfo:
+    zi = zipfile.ZipInfo(name, date_time=_DATE)
+    zi.compress_type = zipfile.ZIP_STORED
+    zi.create_system = 3                 # unix, whatever the host
+    zi.external_attr = 0o644 << 16
+    return zi
+
+
+def encode(arrays: dict[str, np.ndarray], meta: dict) -> bytes:
+    """The bytes of a dataset file (what save writes)."""
+    members = {}
+    for name, a in arrays.items():
+        if not name or "/" in name or name.startswith(".") or name + ".npy" == META:
+            raise ValueError(f"bad array name {name!r}")
+        a = np.ascontiguousarray(a)
+        if a.dtype.hasobject:
+            raise ValueError(f"array {name!r} has dtype {a.dtype}: object arrays need pickle")
+        buf = io.BytesIO()
+        np.save(buf, a, allow_pickle=False)
+        members[name + ".npy"] = buf.getvalue()
+    m = dict(_jsonable(meta))
+    m["format"], m["format_version"] = FORMAT, FORMAT_VERSION
+    members[META] = json.dumps(m, sort_keys=True, indent=1, allow_nan=False).encode() + b"\n"
+    out = io.BytesIO()
+    with zipfile.ZipFile(out, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:
+        for name in sorted(members):
+            zf.writestr(_member(name), members[name])
+    cctx = zstandard.ZstdCompressor(level=LEVEL, write_content_size=True, threads=0)
+    return cctx.compress(out.getvalue())
+
+
+def save(path: str, arrays: dict[str, np.ndarray], meta: dict) -> None:
+    """Write a dataset atomically; the same arrays and meta give byte-identical files."""
+    lcmlog.write_atomic(str(path), encode(arrays, meta))
+
+
+def decode(data: bytes) -> tuple[dict[str, np.ndarray], dict]:
+    try:
+        raw = zstandard.ZstdDecompressor().decompress(data, max_output_size=MAX_BYTES)
+    except zstandard.ZstdError as e:
+        raise ValueError(f"not a zstd-compressed dataset: {e}") from None
+    try:
+        zf = zipfile.ZipFile(io.BytesIO(raw))
+        meta = json.loads(zf.read(META))
+    except (zipfile.BadZipFile, KeyError, json.JSONDecodeError) as e:
+        raise ValueError(f"not a {FORMAT} file: {e}") from None
+    if meta.get("format") != FORMAT:
+        raise ValueError(f"not a {FORMAT} file (format {meta.get('format')!r})")
+    if not isinstance(meta.get("format_version"), int) or meta["format_version"] > FORMAT_VERSION:
+        raise ValueError(f"{FORMAT} version {meta.get('format_version')} is newer than this "
+                         f"reader ({FORMAT_VERSION})")
+    arrays = {}
+    for name in zf.namelist():
+        if name.endswith(".npy"):
+            arrays[name[:-4]] = np.load(io.BytesIO(zf.read(name)), allow_pickle=False)
+    return arrays, meta
+
+
+def load(path: str) -> tuple[dict[str, np.ndarray], dict]:
+    """(arrays, meta) of a dataset file; ValueError if it is not one."""
+    with open(path, "rb") as f:
+        return decode(f.read())
+
+
+# ---------------------------------------------------------------------------- summary
+@dataclass
+class Args:
+    path: str = ""      # dataset file to summarise
+
+
+def summary(arrays: dict[str, np.ndarray], meta: dict) -> list[str]:
+    lines = [f"format\t{meta.get('format')} v{meta.get('format_version')}"]
+    for name in sorted(arrays):
+        a = arrays[name]
+        lines.append(f"array\t{name}\t{tuple(a.shape)}\t{a.dtype}")
+    n_ep = len(arrays["episode_id"]) if "episode_id" in arrays else 0
+    n_fr = len(arrays["step"]) if "step" in arrays else 0
+    lines.append(f"episodes\t{n_ep}")
+    lines.append(f"frames\t{n_fr}")
+    tasks = meta.get("task_instructions", [])
+    if "task_id" in arrays:
+        per_task = Counter(arrays["task_id"].tolist())
+        for t in sorted(per_task):
+            text = tasks[t] if 0 <= t < len(tasks) else ""
+            lines.append(f"task\t{t}\t{per_task[t]}\t{text}")
+    if meta.get("dropped"):
+        lines.append(f"dropped\t{len(meta['dropped'])}")
+    return lines
+
+
+def main(args: Args) -> int:
+    try:
+        arrays, meta = load(args.path)
+    except (OSError, ValueError) as e:
+        raise SystemExit(f"error: {args.path}: {e}") from None
+    print("\n".join(summary(arrays, meta)))
+    return 0
+
+
+if __name__ == "__main__":
+    import argparse
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("path", help="dataset file (" + SUFFIX + ")")
+    sys.exit(main(Args(**vars(p.parse_args()))))

@@ -1,0 +1,335 @@
+"""Convert LCM logs (collector episode files or lcm-logger recordings) into one dataset file.
+
+    .venv/bin/python tools/log_to_dataset.py data/demos --source demo --only-success --out runs/demos.rsd.zst
+
+Inputs are log files or directories (searched recursively for *.lcmlog and *.lcmlog.zst),
+read in sorted path order. RESTEER_OBS (observation_t) and RESTEER_EVENT (event_t) are
+decoded, RESTEER_SIM_INFO supplies task names, other channels are ignored; undecodable
+messages are counted and reported. Observations are grouped into episodes by (log file,
+sim_id, env_id, episode_id); an episode is complete once an observation with episode_over
+or its EPISODE_END event is seen. Incomplete episodes (e.g. a truncated log) are dropped,
+one stderr line each, and listed in meta["dropped"]. Frame s is observation s paired with
+the action executed next (observation s+1's last_action). Formats and labels: docs/data.md.
+stdout: the path written; stderr: warnings, dropped episodes, a summary line.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import sys
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import dataset  # noqa: E402
+import lcmlog  # noqa: E402
+
+from resteer import event_t, observation_t, sim_info_t  # noqa: E402
+
+SOURCES = ("demo", "steergen", "srbc")          # frame/episode `source` codes 0, 1, 2
+CONVERTER_VERSION = 1
+DECODE = {"RESTEER_OBS": observation_t, "RESTEER_EVENT": event_t, "RESTEER_SIM_INFO": sim_info_t}
+STATE = ("time_s", "qpos", "qvel", "qacc_warmstart", "ctrl", "act", "mocap_pos", "mocap_quat")
+
+
+@dataclass
+class Args:
+    inputs: list[str] = field(default_factory=list)  # log files and/or directories to search
+    out: str = ""                # dataset file to write (suffix .rsd.zst)
+    source: str = "demo"         # where the episodes come from: demo, steergen or srbc
+    only_success: bool = False   # keep only episodes that succeeded at their final instruction
+    progress: bool = False       # \r event counter on stderr
+
+
+@dataclass
+class Episode:
+    file: str                    # log file name, relative to its input
+    key: tuple                   # (sim_id, env_id, episode_id)
+    order: int                   # how many episodes with this key came before in the file
+    started: bool = False        # EPISODE_START / STATE_SET event seen
+    over: bool = False           # observation with episode_over seen
+    end: object = None           # the EPISODE_END event
+    obs: dict = field(default_factory=dict)  # step -> observation (the last one of a step wins)
+    replaced: int = 0            # re-published steps replaced
+
+
+def find_logs(inputs: list[str]) -> list[tuple[str, str]]:
+    """(path, name relative to its input) of every log, sorted by path, each file once."""
+    found: dict[str, str] = {}
+    for inp in inputs:
+        p = Path(inp)
+        if p.is_dir():
+            for f in p.rglob("*"):
+                if f.is_file() and (f.name.endswith(".lcmlog") or f.name.endswith(".lcmlog.zst")):
+                    found.setdefault(str(f), str(f.relative_to(p)))
+        elif p.is_file():
+            found.setdefault(str(p), p.name)
+        else:
+            raise SystemExit(f"error: {inp}: no such file or directory")
+    return sorted(found.items())
+
+
+def sha256(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def read_episodes(path: str, name: str, stats: dict, infos: dict, progress: str | None):
+    """Every episode seen in one log (complete or not) and the damage message (or None)."""
+    open_eps: dict[tuple, Episode] = {}
+    seen: dict[tuple, int] = {}
+    done: list[Episode] = []
+
+    def start(key, started):
+        if key in open_eps:
+            done.append(open_eps.pop(key))
+        seen[key] = seen.get(key, -1) + 1
+        open_eps[key] = Episode(name, key, seen[key], started=started)
+        return open_eps[key]
+
+    damage = None
+    try:
+        for n, ev in enumerate(lcmlog.read(path)):
+            stats["events"] += 1
+            if progress is not None and n % 2000 == 0:
+                print(f"\r{progress} {n} events", end="", file=sys.stderr, flush=True)
+            t = DECODE.get(ev.channel)
+            if t is None:
+                continue
+            try:
+                m = t.decode(ev.data)
+            except Exception:  # wrong type, truncated or corrupt: count, go on
+                stats["undecodable"][ev.channel] = stats["undecodable"].get(ev.channel, 0) + 1
+                continue
+            if t is sim_info_t:
+                infos.setdefault(m.sim_id, m)
+                continue
+            key = (m.sim_id, m.env_id, m.episode_id)
+            if t is event_t:
+                stats["lcm_events"] += 1
+                if m.type in (event_t.EPISODE_START, event_t.STATE_SET):
+                    start(key, True)
+                elif m.type == event_t.EPISODE_END and key in open_eps:
+                    open_eps[key].end = m
+                continue
+            stats["observations"] += 1
+            ep = open_eps.get(key)
+            if ep is None or ep.over or ep.end is not None or (ep.obs and m.step < max(ep.obs)):
+                ep = start(key, False)
+            if m.step in ep.obs:
+                ep.replaced += 1
+            ep.obs[m.step] = m
+            ep.over = ep.over or m.episode_over
+    except lcmlog.LogDamage as e:
+        damage = str(e)
+    done.extend(open_eps.values())
+    done.sort(key=lambda e: (e.key, e.order))
+    return done, damage
+
+
+def problem(ep: Episode, damage: str | None) -> str | None:
+    """Why an episode cannot be used, or None."""
+    if not (ep.over or ep.end is not None):
+        return "incomplete (no episode_over observation or EPISODE_END event)" + \
+            ("; log damaged" if damage else "")
+    steps = sorted(ep.obs)
+    if not steps:
+        return "no observations"
+    if not ep.started and steps[0] != 0:
+        return f"log starts mid-episode (first step {steps[0]}, no start event)"
+    if len(steps) < 2:
+        return "a single observation, no frames"
+    if steps[-1] - steps[0] + 1 != len(steps):
+        missing = sorted(set(range(steps[0], steps[-1] + 1)) - set(steps))
+        return f"{len(missing)} missing steps (first {missing[0]})"
+    return None
+
+
+def layout_of(o) -> dict:
+    s = o.state
+    return {"scene": o.scene, "n_joints": o.n_joints, "object_names": list(o.object_names),
+            "fixture_names": list(o.fixture_names), "n_tasks": o.n_tasks,
+            "fixture_joint_names": list(o.fixture_joint_names),
+            "state_sizes": [s.nq, s.nv, s.nu, s.na, s.nmocap]}
+
+
+def state_arrays(obs: list, prefix: str) -> dict:
+    n, s0 = len(obs), obs[0].state
+    shapes = {"time_s": (), "qpos": (s0.nq,), "qvel": (s0.nv,), "qacc_warmstart": (s0.nv,),
+              "ctrl": (s0.nu,), "act": (s0.na,), "mocap_pos": (s0.nmocap, 3),
+              "mocap_quat": (s0.nmocap, 4)}
+    return {prefix + k: np.array([getattr(o.state, k) for o in obs], np.float64).reshape(n, *shapes[k])
+            for k in STATE}
+
+
+def episode_arrays(ep: Episode, source: int) -> tuple[dict, dict]:
+    """Per-frame arrays and per-episode values of one complete, gap-free episode."""
+    obs = [ep.obs[s] for s in sorted(ep.obs)]
+    fr, nxt, fin = obs[:-1], obs[1:], obs[-1]
+    n = len(fr)
+
+    def f32(name, *shape):
+        return np.array([getattr(o, name) for o in fr], np.float32).reshape(n, *shape)
+
+    action = np.array([o.last_action for o in nxt], np.float32).reshape(n, 7)
+    closed = action[:, 6] > 0
+    stage = np.zeros(n, np.int8)
+    if closed.any():
+        c = int(np.argmax(closed))
+        reopen = np.nonzero(~closed[c:])[0]
+        r = c + int(reopen[0]) if len(reopen) else n
+        stage[c:r], stage[r:] = 1, 2
+    eef = np.array([o.eef_pos for o in obs], np.float64)
+    seg = np.linalg.norm(np.diff(eef, axis=0), axis=1)
+    o0 = fr[0]
+    frames = {
+        "step": np.array([o.step for o in fr], np.int32),
+        "task_id": np.array([o.task_index for o in fr], np.int16),
+        "source": np.full(n, source, np.int8), "stage": stage,
+        "dist_to_go_m": np.cumsum(seg[::-1])[::-1].astype(np.float32),
+        "action": action, "eef_pos": f32("eef_pos", 3), "eef_quat": f32("eef_quat", 4),
+        "gripper_opening_m": f32("gripper_opening_m"), "gripper_command": f32("gripper_command"),
+        "joint_pos": f32("joint_pos", o0.n_joints), "joint_vel": f32("joint_vel", o0.n_joints),
+        "object_pose": f32("object_pose", o0.n_objects, 7),
+        "fixture_pose": f32("fixture_pose", o0.n_fixtures, 7),
+        "fixture_joint_pos": f32("fixture_joint_pos", o0.n_fixture_joints),
+        "task_success": np.array([o.task_success for o in fr], bool).reshape(n, o0.n_tasks),
+        **state_arrays(fr, "state_"),
+    }
+    if ep.end is not None:
+        success = bool(ep.end.success)
+    else:
+        success = 0 <= fin.task_index < fin.n_tasks and bool(fin.task_success[fin.task_index])
+    episode = {
+        "episode_id": np.int64(ep.key[2]), "episode_layout_seed": np.int64(o0.layout_seed),
+        "episode_env_id": np.int32(ep.key[1]), "episode_frame_count": np.int32(n),
+        "episode_step_start": np.int32(o0.step), "episode_success": np.bool_(success),
+        "episode_task_id": np.int16(fin.task_index), "episode_source": np.int8(source),
+        "episode_end_reason": np.int8(ep.end.end_reason if ep.end is not None else 0),
+        "final_eef_pos": np.array(fin.eef_pos, np.float32),
+        **{k: v[0] for k, v in state_arrays([fin], "final_state_").items()},
+    }
+    return frames, episode
+
+
+def convert(args: Args) -> tuple[dict, dict]:
+    """(arrays, meta) of the dataset made from args.inputs; pure apart from reading files."""
+    if args.source not in SOURCES:
+        raise SystemExit(f"error: unknown source {args.source!r} (one of {', '.join(SOURCES)})")
+    logs = find_logs(args.inputs)
+    if not logs:
+        raise SystemExit("error: no *.lcmlog or *.lcmlog.zst files in " + " ".join(args.inputs))
+    source = SOURCES.index(args.source)
+    stats = {"files": len(logs), "events": 0, "lcm_events": 0, "observations": 0,
+             "undecodable": {}, "replaced_steps": 0, "episodes_seen": 0, "not_success": 0}
+    infos: dict = {}
+    files, dropped, frames, episodes, sims, names = [], [], [], [], [], []
+    layout, instr = None, {}
+    for i, (path, name) in enumerate(logs):
+        tag = f"[{i + 1}/{len(logs)}] {name}" if args.progress else None
+        eps, damage = read_episodes(path, name, stats, infos, tag)
+        files.append({"name": name, "sha256": sha256(path), "damage": damage})
+        if damage:
+            print(f"warning: {damage}", file=sys.stderr)
+        for ep in eps:
+            stats["episodes_seen"] += 1
+            why = problem(ep, damage)
+            if why is None:
+                o = ep.obs[min(ep.obs)]
+                if any(layout_of(x) != layout_of(o) for x in (ep.obs[min(ep.obs)], ep.obs[max(ep.obs)])) \
+                        or (layout is not None and layout_of(o) != layout):
+                    why = "scene layout (names or sizes) differs from the first episode"
+            if why is None:
+                pairs = {o.task_index: o.instruction for o in ep.obs.values() if o.task_index >= 0}
+                if any(instr.get(t, s) != s for t, s in pairs.items()):
+                    why = "task index / instruction pairs contradict earlier episodes"
+            if why is not None:
+                d = {"file": name, "sim_id": ep.key[0], "env_id": ep.key[1],
+                     "episode_id": ep.key[2], "reason": why}
+                dropped.append(d)
+                print(f"dropped: {name} sim {ep.key[0]} env {ep.key[1]} episode {ep.key[2]}: {why}",
+                      file=sys.stderr)
+                continue
+            fa, ea = episode_arrays(ep, source)
+            if args.only_success and not ea["episode_success"]:
+                stats["not_success"] += 1
+                continue
+            layout = layout or layout_of(ep.obs[min(ep.obs)])
+            instr.update(pairs)
+            stats["replaced_steps"] += ep.replaced
+            frames.append(fa)
+            episodes.append(ea)
+            sims.append(ep.key[0])
+            names.append(name)
+    if args.progress:
+        print("\r", end="", file=sys.stderr)
+    if not episodes:
+        raise SystemExit(f"error: no episodes to write ({len(dropped)} dropped, "
+                         f"{stats['not_success']} unsuccessful)")
+    for ch, n in sorted(stats["undecodable"].items()):
+        print(f"warning: {n} undecodable messages on {ch}", file=sys.stderr)
+    arrays = {k: np.concatenate([f[k] for f in frames]) for k in frames[0]}
+    arrays.update({k: np.stack([e[k] for e in episodes]) for k in episodes[0]})
+    counts = np.array([len(f["step"]) for f in frames], np.int64)
+    arrays["episode_frame_start"] = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+    arrays["episode"] = np.repeat(np.arange(len(episodes), dtype=np.int32), counts)
+    n_tasks = layout["n_tasks"]
+    info = next((infos[s] for s in sims if s in infos), next(iter(infos.values()), None))
+    tasks = [instr.get(t, "") for t in range(n_tasks)]
+    task_names = [""] * n_tasks
+    if info is not None and info.n_tasks == n_tasks:
+        task_names = list(info.task_names)
+        for t, s in enumerate(info.task_instructions):
+            if tasks[t] and tasks[t] != s:
+                print(f"warning: task {t}: sim info says {s!r}, observations {tasks[t]!r}",
+                      file=sys.stderr)
+            tasks[t] = tasks[t] or s
+    stats.update(episodes=len(episodes), frames=int(counts.sum()), dropped=len(dropped))
+    opts = asdict(args)
+    for k in ("inputs", "out", "progress"):  # paths and display: not part of the content
+        opts.pop(k)
+    meta = {"kind": "frames", "converter": "tools/log_to_dataset.py",
+            "converter_version": CONVERTER_VERSION, "scene": layout["scene"],
+            "object_names": layout["object_names"], "fixture_names": layout["fixture_names"],
+            "fixture_joint_names": layout["fixture_joint_names"], "task_instructions": tasks,
+            "task_names": task_names, "source_names": list(SOURCES),
+            "episode_sim_ids": sims, "episode_files": names, "files": files,
+            "dropped": dropped, "counts": stats, "options": opts}
+    return arrays, meta
+
+
+def main(args: Args) -> int:
+    if not args.out:
+        raise SystemExit("error: --out is required")
+    if not args.out.endswith(dataset.SUFFIX):
+        print(f"warning: {args.out}: dataset files should end with {dataset.SUFFIX}", file=sys.stderr)
+    arrays, meta = convert(args)
+    try:
+        dataset.save(args.out, arrays, meta)
+    except OSError as e:
+        raise SystemExit(f"error: cannot write {args.out}: {e}") from None
+    c = meta["counts"]
+    print(f"{args.out}: {c['episodes']} episodes, {c['frames']} frames from {c['files']} logs "
+          f"({c['dropped']} dropped, {c['not_success']} unsuccessful skipped)", file=sys.stderr)
+    print(args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    import argparse
+    import logging
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("inputs", nargs="+", help="log files or directories")
+    p.add_argument("--out", required=True, help="dataset file to write (.rsd.zst)")
+    p.add_argument("--source", choices=SOURCES, default="demo", help="origin of the episodes")
+    p.add_argument("--only-success", action="store_true", help="keep only successful episodes")
+    p.add_argument("--no-progress", action="store_true", help="no progress counter on stderr")
+    a = p.parse_args()
+    logging.basicConfig(level=logging.WARNING, format="%(message)s")
+    sys.exit(main(Args(inputs=a.inputs, out=a.out, source=a.source, only_success=a.only_success,
+                       progress=sys.stderr.isatty() and not a.no_progress)))
