@@ -39,11 +39,42 @@ class LogDamage(Exception):
     """The log ends in a truncated or corrupt event; everything before it was read."""
 
 
+class _ZstReader:
+    """Streaming zstd decompression that notices a cut-off frame (stream_reader does not)."""
+
+    def __init__(self, path: str):
+        self.f = open(path, "rb")
+        self.d = zstandard.ZstdDecompressor().decompressobj()
+        self.buf = bytearray()
+        self.in_frame = False
+
+    def read(self, n: int) -> bytes:
+        while len(self.buf) < n:
+            chunk = self.f.read(1 << 16)
+            if not chunk:
+                if self.in_frame:
+                    raise zstandard.ZstdError("compressed stream ends inside a frame (truncated file)")
+                break
+            while chunk:
+                self.in_frame = True
+                self.buf += self.d.decompress(chunk)
+                if not self.d.eof:
+                    break
+                chunk, self.in_frame = self.d.unused_data, False  # next frame, if any
+                self.d = zstandard.ZstdDecompressor().decompressobj()
+        out = bytes(self.buf[:n])
+        del self.buf[:n]
+        return out
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.f.close()
+
+
 def _open(path: str):
-    f = open(path, "rb")
-    if path.endswith(".zst"):
-        return zstandard.ZstdDecompressor().stream_reader(f, read_across_frames=True, closefd=True)
-    return f
+    return _ZstReader(path) if path.endswith(".zst") else open(path, "rb")
 
 
 def read(path: str) -> Iterator[Event]:

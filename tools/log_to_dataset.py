@@ -15,7 +15,6 @@ stdout: the path written; stderr: warnings, dropped episodes, a summary line.
 from __future__ import annotations
 
 import hashlib
-import os
 import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -24,6 +23,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import dataset  # noqa: E402
+from cli import UserError  # noqa: E402
 import lcmlog  # noqa: E402
 
 from resteer import event_t, observation_t, sim_info_t  # noqa: E402
@@ -45,7 +45,6 @@ class Args:
 
 @dataclass
 class Episode:
-    file: str                    # log file name, relative to its input
     key: tuple                   # (sim_id, env_id, episode_id)
     order: int                   # how many episodes with this key came before in the file
     started: bool = False        # EPISODE_START / STATE_SET event seen
@@ -53,6 +52,7 @@ class Episode:
     end: object = None           # the EPISODE_END event
     obs: dict = field(default_factory=dict)  # step -> observation (the last one of a step wins)
     replaced: int = 0            # re-published steps replaced
+    last: int = -1               # highest step seen
 
 
 def find_logs(inputs: list[str]) -> list[tuple[str, str]]:
@@ -67,29 +67,26 @@ def find_logs(inputs: list[str]) -> list[tuple[str, str]]:
         elif p.is_file():
             found.setdefault(str(p), p.name)
         else:
-            raise SystemExit(f"error: {inp}: no such file or directory")
+            raise UserError(f"{inp}: no such file or directory")
     return sorted(found.items())
 
 
 def sha256(path: str) -> str:
-    h = hashlib.sha256()
     with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
-def read_episodes(path: str, name: str, stats: dict, infos: dict, progress: str | None):
-    """Every episode seen in one log (complete or not) and the damage message (or None)."""
+def read_episodes(path: str, stats: dict, infos: dict, progress: str | None, on_close) -> str | None:
+    """Streams one log: calls on_close(episode) for every episode seen (complete or not),
+    as soon as it is over; returns the damage message (or None)."""
     open_eps: dict[tuple, Episode] = {}
     seen: dict[tuple, int] = {}
-    done: list[Episode] = []
 
     def start(key, started):
         if key in open_eps:
-            done.append(open_eps.pop(key))
+            on_close(open_eps.pop(key))
         seen[key] = seen.get(key, -1) + 1
-        open_eps[key] = Episode(name, key, seen[key], started=started)
+        open_eps[key] = Episode(key, seen[key], started=started)
         return open_eps[key]
 
     damage = None
@@ -97,7 +94,7 @@ def read_episodes(path: str, name: str, stats: dict, infos: dict, progress: str 
         for n, ev in enumerate(lcmlog.read(path)):
             stats["events"] += 1
             if progress is not None and n % 2000 == 0:
-                print(f"\r{progress} {n} events", end="", file=sys.stderr, flush=True)
+                print(f"\r{progress} {n} events".ljust(79), end="", file=sys.stderr, flush=True)
             t = DECODE.get(ev.channel)
             if t is None:
                 continue
@@ -119,34 +116,31 @@ def read_episodes(path: str, name: str, stats: dict, infos: dict, progress: str 
                 continue
             stats["observations"] += 1
             ep = open_eps.get(key)
-            if ep is None or ep.over or ep.end is not None or (ep.obs and m.step < max(ep.obs)):
+            if ep is None or ep.over or ep.end is not None or m.step < ep.last:
                 ep = start(key, False)
             if m.step in ep.obs:
                 ep.replaced += 1
             ep.obs[m.step] = m
+            ep.last = max(ep.last, m.step)
             ep.over = ep.over or m.episode_over
     except lcmlog.LogDamage as e:
         damage = str(e)
-    done.extend(open_eps.values())
-    done.sort(key=lambda e: (e.key, e.order))
-    return done, damage
+    for ep in open_eps.values():
+        on_close(ep)
+    return damage
 
 
-def problem(ep: Episode, damage: str | None) -> str | None:
+def problem(ep: Episode) -> str | None:
     """Why an episode cannot be used, or None."""
     if not (ep.over or ep.end is not None):
-        return "incomplete (no episode_over observation or EPISODE_END event)" + \
-            ("; log damaged" if damage else "")
+        return "incomplete (no episode_over observation or EPISODE_END event)"
     steps = sorted(ep.obs)
-    if not steps:
-        return "no observations"
+    if len(steps) < 2:
+        return "fewer than two observations, no frames"
     if not ep.started and steps[0] != 0:
         return f"log starts mid-episode (first step {steps[0]}, no start event)"
-    if len(steps) < 2:
-        return "a single observation, no frames"
     if steps[-1] - steps[0] + 1 != len(steps):
-        missing = sorted(set(range(steps[0], steps[-1] + 1)) - set(steps))
-        return f"{len(missing)} missing steps (first {missing[0]})"
+        return f"{steps[-1] - steps[0] + 1 - len(steps)} missing steps (lost messages?)"
     return None
 
 
@@ -217,13 +211,26 @@ def episode_arrays(ep: Episode, source: int) -> tuple[dict, dict]:
     return frames, episode
 
 
+def summarize(ep: Episode, source: int) -> dict:
+    """What convert needs of one episode (its arrays if usable), so its messages can go."""
+    r = {"key": ep.key, "order": ep.order, "why": problem(ep), "replaced": ep.replaced}
+    if r["why"] is None:
+        r["layout"] = layout_of(ep.obs[min(ep.obs)])
+        r["pairs"] = {o.task_index: o.instruction for o in ep.obs.values() if o.task_index >= 0}
+        try:
+            r["frames"], r["episode"] = episode_arrays(ep, source)
+        except ValueError:  # ragged: a reshape did not fit
+            r["why"] = "array sizes change within the episode"
+    return r
+
+
 def convert(args: Args) -> tuple[dict, dict]:
     """(arrays, meta) of the dataset made from args.inputs; pure apart from reading files."""
     if args.source not in SOURCES:
-        raise SystemExit(f"error: unknown source {args.source!r} (one of {', '.join(SOURCES)})")
+        raise UserError(f"unknown source {args.source!r} (one of {', '.join(SOURCES)})")
     logs = find_logs(args.inputs)
     if not logs:
-        raise SystemExit("error: no *.lcmlog or *.lcmlog.zst files in " + " ".join(args.inputs))
+        raise UserError("no *.lcmlog or *.lcmlog.zst files in " + " ".join(args.inputs))
     source = SOURCES.index(args.source)
     stats = {"files": len(logs), "events": 0, "lcm_events": 0, "observations": 0,
              "undecodable": {}, "replaced_steps": 0, "episodes_seen": 0, "not_success": 0}
@@ -232,87 +239,73 @@ def convert(args: Args) -> tuple[dict, dict]:
     layout, instr = None, {}
     for i, (path, name) in enumerate(logs):
         tag = f"[{i + 1}/{len(logs)}] {name}" if args.progress else None
-        eps, damage = read_episodes(path, name, stats, infos, tag)
+        recs: list[dict] = []
+        damage = read_episodes(path, stats, infos, tag, lambda ep: recs.append(summarize(ep, source)))
         files.append({"name": name, "sha256": sha256(path), "damage": damage})
         if damage:
             print(f"warning: {damage}", file=sys.stderr)
-        for ep in eps:
+        for r in sorted(recs, key=lambda r: (r["key"], r["order"])):  # not in bus order
             stats["episodes_seen"] += 1
-            why = problem(ep, damage)
-            if why is None:
-                o = ep.obs[min(ep.obs)]
-                if any(layout_of(x) != layout_of(o) for x in (ep.obs[min(ep.obs)], ep.obs[max(ep.obs)])) \
-                        or (layout is not None and layout_of(o) != layout):
-                    why = "scene layout (names or sizes) differs from the first episode"
-            if why is None:
-                pairs = {o.task_index: o.instruction for o in ep.obs.values() if o.task_index >= 0}
-                if any(instr.get(t, s) != s for t, s in pairs.items()):
-                    why = "task index / instruction pairs contradict earlier episodes"
+            why, key = r["why"], r["key"]
+            if why and why.startswith("incomplete") and damage:
+                why += "; log damaged"
+            if why is None and layout is not None and r["layout"] != layout:
+                why = "scene layout (names or sizes) differs from the first episode"
+            if why is None and any(instr.get(t, text) != text for t, text in r["pairs"].items()):
+                why = "task index / instruction pairs contradict earlier episodes"
             if why is not None:
-                d = {"file": name, "sim_id": ep.key[0], "env_id": ep.key[1],
-                     "episode_id": ep.key[2], "reason": why}
-                dropped.append(d)
-                print(f"dropped: {name} sim {ep.key[0]} env {ep.key[1]} episode {ep.key[2]}: {why}",
+                dropped.append({"file": name, "sim_id": key[0], "env_id": key[1],
+                                "episode_id": key[2], "reason": why})
+                print(f"dropped: {name} sim {key[0]} env {key[1]} episode {key[2]}: {why}",
                       file=sys.stderr)
                 continue
-            fa, ea = episode_arrays(ep, source)
-            if args.only_success and not ea["episode_success"]:
+            if args.only_success and not r["episode"]["episode_success"]:
                 stats["not_success"] += 1
                 continue
-            layout = layout or layout_of(ep.obs[min(ep.obs)])
-            instr.update(pairs)
-            stats["replaced_steps"] += ep.replaced
-            frames.append(fa)
-            episodes.append(ea)
-            sims.append(ep.key[0])
+            layout = layout or r["layout"]
+            instr.update(r["pairs"])
+            stats["replaced_steps"] += r["replaced"]
+            frames.append(r["frames"])
+            episodes.append(r["episode"])
+            sims.append(key[0])
             names.append(name)
     if args.progress:
-        print("\r", end="", file=sys.stderr)
-    if not episodes:
-        raise SystemExit(f"error: no episodes to write ({len(dropped)} dropped, "
-                         f"{stats['not_success']} unsuccessful)")
+        print(file=sys.stderr)
     for ch, n in sorted(stats["undecodable"].items()):
         print(f"warning: {n} undecodable messages on {ch}", file=sys.stderr)
+    if not episodes:
+        raise UserError(f"no episodes to write ({len(dropped)} dropped, "
+                        f"{stats['not_success']} unsuccessful)")
     arrays = {k: np.concatenate([f[k] for f in frames]) for k in frames[0]}
     arrays.update({k: np.stack([e[k] for e in episodes]) for k in episodes[0]})
     counts = np.array([len(f["step"]) for f in frames], np.int64)
     arrays["episode_frame_start"] = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
     arrays["episode"] = np.repeat(np.arange(len(episodes), dtype=np.int32), counts)
+    # task texts: observed (index, instruction) pairs, completed by the sim's sim_info_t
     n_tasks = layout["n_tasks"]
+    tasks, task_names = [instr.get(t, "") for t in range(n_tasks)], [""] * n_tasks
     info = next((infos[s] for s in sims if s in infos), next(iter(infos.values()), None))
-    tasks = [instr.get(t, "") for t in range(n_tasks)]
-    task_names = [""] * n_tasks
     if info is not None and info.n_tasks == n_tasks:
         task_names = list(info.task_names)
-        for t, s in enumerate(info.task_instructions):
-            if tasks[t] and tasks[t] != s:
-                print(f"warning: task {t}: sim info says {s!r}, observations {tasks[t]!r}",
-                      file=sys.stderr)
-            tasks[t] = tasks[t] or s
+        tasks = [t or text for t, text in zip(tasks, info.task_instructions)]
     stats.update(episodes=len(episodes), frames=int(counts.sum()), dropped=len(dropped))
-    opts = asdict(args)
-    for k in ("inputs", "out", "progress"):  # paths and display: not part of the content
-        opts.pop(k)
-    meta = {"kind": "frames", "converter": "tools/log_to_dataset.py",
-            "converter_version": CONVERTER_VERSION, "scene": layout["scene"],
-            "object_names": layout["object_names"], "fixture_names": layout["fixture_names"],
-            "fixture_joint_names": layout["fixture_joint_names"], "task_instructions": tasks,
-            "task_names": task_names, "source_names": list(SOURCES),
-            "episode_sim_ids": sims, "episode_files": names, "files": files,
-            "dropped": dropped, "counts": stats, "options": opts}
+    opts = {k: v for k, v in asdict(args).items() if k not in ("inputs", "out", "progress")}
+    meta = {k: layout[k] for k in ("scene", "object_names", "fixture_names", "fixture_joint_names")}
+    meta.update(kind="frames", converter="tools/log_to_dataset.py", converter_version=CONVERTER_VERSION,
+                task_instructions=tasks, task_names=task_names, source_names=list(SOURCES),
+                episode_sim_ids=sims, episode_files=names, files=files, dropped=dropped,
+                counts=stats, options=opts)
     return arrays, meta
 
 
 def main(args: Args) -> int:
     if not args.out:
-        raise SystemExit("error: --out is required")
-    if not args.out.endswith(dataset.SUFFIX):
-        print(f"warning: {args.out}: dataset files should end with {dataset.SUFFIX}", file=sys.stderr)
+        raise UserError("--out is required")
     arrays, meta = convert(args)
     try:
         dataset.save(args.out, arrays, meta)
     except OSError as e:
-        raise SystemExit(f"error: cannot write {args.out}: {e}") from None
+        raise UserError(f"cannot write {args.out}: {e}") from None
     c = meta["counts"]
     print(f"{args.out}: {c['episodes']} episodes, {c['frames']} frames from {c['files']} logs "
           f"({c['dropped']} dropped, {c['not_success']} unsuccessful skipped)", file=sys.stderr)
@@ -322,14 +315,16 @@ def main(args: Args) -> int:
 
 if __name__ == "__main__":
     import argparse
-    import logging
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("inputs", nargs="+", help="log files or directories")
     p.add_argument("--out", required=True, help="dataset file to write (.rsd.zst)")
     p.add_argument("--source", choices=SOURCES, default="demo", help="origin of the episodes")
     p.add_argument("--only-success", action="store_true", help="keep only successful episodes")
     p.add_argument("--no-progress", action="store_true", help="no progress counter on stderr")
     a = p.parse_args()
-    logging.basicConfig(level=logging.WARNING, format="%(message)s")
-    sys.exit(main(Args(inputs=a.inputs, out=a.out, source=a.source, only_success=a.only_success,
-                       progress=sys.stderr.isatty() and not a.no_progress)))
+    try:
+        sys.exit(main(Args(a.inputs, a.out, a.source, a.only_success,
+                           progress=sys.stderr.isatty() and not a.no_progress)))
+    except UserError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(1)

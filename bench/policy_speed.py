@@ -1,0 +1,91 @@
+"""Inference latency of the flow-matching chunk policy (policy/model.py) on the CPU.
+
+    .venv/bin/python bench/policy_speed.py --threads 1            # random init, default size
+    .venv/bin/python bench/policy_speed.py --checkpoint ckpt/base/policy --threads 2
+
+Measures policy.sample (features normalisation, FiLM, 10 Euler steps, clipping) for:
+batch 1 (one chunk for one state), batch 32 (one chunk per state for 32 states) and 320 chunks
+for one state (10 instructions x 32 samples, one batched call: the CMI scorer's request).
+Median and 90th percentile over --repeats calls after --warmup calls. Other processes share
+the CPU, so numbers are noisy: compare medians from the same machine and moment.
+stdout: a markdown table; stderr: the model size.
+"""
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tools"))
+sys.path.insert(0, str(ROOT))
+import cli  # noqa: E402
+from policy import model as pm  # noqa: E402
+
+TASKS = ["open the middle drawer of the cabinet", "open the top drawer and put the bowl inside",
+         "push the plate to the front of the stove", "put the bowl on the plate",
+         "put the bowl on the stove", "put the bowl on top of the cabinet",
+         "put the cream cheese in the bowl", "put the wine bottle on the rack",
+         "put the wine bottle on top of the cabinet", "turn on the stove"]
+
+
+@dataclass
+class Args:
+    checkpoint: str = ""     # policy checkpoint directory (default: random init, default size)
+    threads: int = 1         # torch.set_num_threads
+    repeats: int = 50        # timed calls per case
+    warmup: int = 5          # untimed calls per case
+
+
+def timed(fn, repeats: int, warmup: int) -> tuple[float, float]:
+    for _ in range(warmup):
+        fn()
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return float(np.median(ts)) * 1e3, float(np.percentile(ts, 90)) * 1e3
+
+
+def main(a: Args) -> int:
+    if a.threads < 1 or a.repeats < 1:
+        raise cli.UserError("--threads and --repeats must be >= 1")
+    torch.set_num_threads(a.threads)
+    if a.checkpoint:
+        try:
+            pol = pm.load(a.checkpoint)
+        except pm.CheckpointError as e:
+            raise cli.UserError(str(e)) from None
+    else:
+        torch.manual_seed(0)
+        cfg = pm.ModelConfig()
+        pol = pm.FlowPolicy(cfg, pm.build_vocab(TASKS), TASKS, np.zeros(cfg.obs_dim),
+                            np.ones(cfg.obs_dim)).eval()
+    tasks = pol.instructions[:10]
+    print(f"model: {pol.num_params()} parameters, hidden {pol.cfg.hidden} x {pol.cfg.layers}, "
+          f"{pol.cfg.flow_steps} Euler steps, {a.threads} thread(s)", file=sys.stderr)
+    rng = np.random.default_rng(0)
+    state = (pol.obs_mean.numpy() + rng.normal(size=(32, pol.cfg.obs_dim)) * pol.obs_std.numpy()
+             ).astype(np.float32)
+    tok = pol.tokenize([tasks[i % len(tasks)] for i in range(32)])
+    tok10 = pol.tokenize(tasks)
+    one10 = np.repeat(state[:1], len(tasks), 0)
+    cases = [("batch 1 (1 chunk)", 1, lambda: pol.sample(state[:1], tok[:1], 1, seed=1)),
+             ("batch 32 (1 chunk per state)", 32, lambda: pol.sample(state, tok, 1, seed=1)),
+             (f"{len(tasks)} instructions x 32 samples, 1 state", 32 * len(tasks),
+              lambda: pol.sample(one10, tok10, 32, seed=1))]
+    print(f"| case ({a.threads} thread(s)) | chunks | median ms | p90 ms | chunks/s |")
+    print("|---|---:|---:|---:|---:|")
+    for name, n, fn in cases:
+        med, p90 = timed(fn, a.repeats, a.warmup)
+        print(f"| {name} | {n} | {med:.2f} | {p90:.2f} | {n / med * 1e3:.0f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    cli.run(main, Args, __doc__)

@@ -1,0 +1,1 @@
+"""Language-conditioned action-chunk policies (see policy/model.py)."""

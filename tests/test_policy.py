@@ -1,0 +1,181 @@
+"""Policy model and BC trainer: resume determinism, sampling, errors, co-training weights.
+
+    .venv/bin/python -m pytest -q tests/test_policy.py
+"""
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tools"))
+sys.path.insert(0, str(ROOT))
+import dataset  # noqa: E402
+import train_bc  # noqa: E402
+from policy import model as pm  # noqa: E402
+
+TASKS = ["open the middle drawer of the cabinet", "open the top drawer and put the bowl inside",
+         "push the plate to the front of the stove", "put the bowl on the plate",
+         "put the bowl on the stove", "put the bowl on top of the cabinet",
+         "put the cream cheese in the bowl", "put the wine bottle on the rack",
+         "put the wine bottle on top of the cabinet", "turn on the stove"]
+
+
+def synthetic(path, episodes=6, length=25, seed=0):
+    """A small dataset in the tools/dataset.py layout; actions depend on state and task."""
+    rng = np.random.default_rng(seed)
+    cols = {k: [] for k in ("episode", "step", "task_id", "action", "eef_pos", "eef_quat",
+                            "gripper_opening_m", "object_pose", "fixture_pose",
+                            "fixture_joint_pos")}
+    for e in range(episodes):
+        task = e % len(TASKS)
+        pos = rng.uniform(-0.3, 0.3, 3)
+        fix = np.tile(np.r_[rng.uniform(-0.4, 0.4, 3), 1, 0, 0, 0], (3, 1))
+        for s in range(length):
+            target = np.array([0.1 * (task % 3), -0.1, 0.2])
+            act = np.r_[np.clip((target - pos) * 5, -1, 1), 0, 0, 0, 1.0 if s > length // 2 else -1.0]
+            q = rng.normal(size=4)
+            obj = np.concatenate([rng.uniform(-0.3, 0.3, (4, 3)), rng.normal(size=(4, 4))], 1)
+            for k, v in (("episode", e), ("step", s), ("task_id", task), ("action", act),
+                         ("eef_pos", pos), ("eef_quat", q / np.linalg.norm(q)),
+                         ("gripper_opening_m", 0.04), ("object_pose", obj),
+                         ("fixture_pose", fix), ("fixture_joint_pos", rng.uniform(0, .1, 4))):
+                cols[k].append(np.copy(v))
+            pos = pos + 0.05 * act[:3]
+    dt = {"episode": np.int32, "step": np.int32, "task_id": np.int16}
+    arrays = {k: np.array(v, dt.get(k, np.float32)) for k, v in cols.items()}
+    dataset.save(str(path), arrays, {"task_instructions": TASKS})
+    return len(arrays["step"])
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    d = tmp_path_factory.mktemp("data")
+    n1 = synthetic(d / "a.rsd.zst", 6, 25, 0)
+    n2 = synthetic(d / "b.rsd.zst", 3, 20, 1)
+    return d, n1, n2
+
+
+def args(d, out, **kw):
+    base = dict(data=f"{d / 'a.rsd.zst'}:1,{d / 'b.rsd.zst'}:3", out=str(out), steps=24,
+                batch=16, warmup=5, hidden=64, ckpt_every=8, progress=False)
+    base.update(kw)
+    return train_bc.Args(**base)
+
+
+def weights(out):
+    with np.load(os.path.join(out, "policy", "weights.npz"), allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+@pytest.fixture(scope="module")
+def trained(data, tmp_path_factory):
+    d = data[0]
+    out = tmp_path_factory.mktemp("full") / "ckpt"
+    assert train_bc.main(args(d, out)) == 0
+    return out
+
+
+def test_resume_identical(data, trained, tmp_path, capsys):
+    d = data[0]
+    out = tmp_path / "ckpt"
+    assert train_bc.main(args(d, out, stop_at=13)) == 0         # interrupted mid-interval
+    assert sorted(p.name for p in out.glob("state-*")) == ["state-00000013"]
+    assert train_bc.main(args(d, out)) == 0                      # same command: resumes
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["steps"] == 24
+    a, b = weights(trained), weights(out)
+    assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+    assert (out / "loss.csv").read_text() == (trained / "loss.csv").read_text()
+    assert (out / "loss.png").read_bytes()[:4] == b"\x89PNG"
+    with pytest.raises(train_bc.cli.UserError, match="another configuration"):
+        train_bc.main(args(d, out, lr=1e-3))
+
+
+def test_sample_shape_and_determinism(trained):
+    pol = pm.load(str(trained / "policy"))
+    feats = np.random.default_rng(0).normal(size=(3, pol.cfg.obs_dim)).astype(np.float32) * .1
+    tok = pol.tokenize(TASKS[:3])
+    x = pol.sample(feats, tok, n=5, seed=7)
+    assert x.shape == (3, 5, 10, 7) and x.dtype == np.float32
+    assert np.abs(x).max() <= 1.0
+    assert np.array_equal(x, pol.sample(feats, tok, n=5, seed=7))
+    assert not np.array_equal(x, pol.sample(feats, tok, n=5, seed=8))
+    assert np.array_equal(pol.sample(feats, TASKS[:3], n=5, seed=7), x)   # strings accepted
+
+
+def test_features_dataset_and_live_agree(data):
+    arrays, _ = dataset.load(str(data[0] / "a.rsd.zst"))
+    f = pm.features(arrays)
+    assert f.shape == (data[1], 49)
+    assert (f[:, 3] >= 0).all()                                  # canonical eef quaternion
+    one = {k: arrays[k][4] for k in ("eef_pos", "eef_quat", "gripper_opening_m",
+                                     "object_pose", "fixture_pose", "fixture_joint_pos")}
+    assert np.array_equal(pm.features(one)[0], f[4])
+
+
+def test_unknown_instruction(trained):
+    pol = pm.load(str(trained / "policy"))
+    with pytest.raises(pm.UnknownInstruction) as e:
+        pol.tokenize(["put the spoon on the plate"])
+    msg = str(e.value)
+    assert "'spoon'" in msg and TASKS[3] in msg
+    with pytest.raises(pm.UnknownInstruction):
+        pol.sample(np.zeros((1, 49), np.float32), ["fly away"], n=1)
+
+
+def test_nan_features_error(trained):
+    pol = pm.load(str(trained / "policy"))
+    obs = {"eef_pos": [0.1, np.nan, 0.2], "eef_quat": [1, 0, 0, 0], "gripper_opening_m": 0.04,
+           "object_pose": np.zeros((4, 7)), "fixture_pose": np.zeros((3, 7)),
+           "fixture_joint_pos": np.zeros(4)}
+    with pytest.raises(ValueError, match="non-finite eef_pos"):
+        pm.features(obs)
+    bad = np.zeros((2, 49), np.float32)
+    bad[1, 5] = np.inf
+    with pytest.raises(ValueError, match="non-finite"):
+        pol.sample(bad, pol.tokenize(TASKS[:2]), n=2)
+
+
+def test_cotraining_weights(data):
+    n1, n2, w1, w2 = 150, 60, 1.0, 3.0
+    p = train_bc.frame_probabilities([n1, n2], [w1, w2])
+    assert np.allclose(p, [w1 / (w1 * n1 + w2 * n2), w2 / (w1 * n1 + w2 * n2)])
+    assert np.isclose(p[0] * n1 + p[1] * n2, 1.0)
+    s = train_bc.Sampler([{"frames": n1, "weight": w1}, {"frames": n2, "weight": w2}])
+    idx = s(np.random.default_rng(0), 200_000)
+    counts = np.bincount(idx, minlength=n1 + n2) / len(idx)
+    assert np.isclose(counts[:n1].sum(), w1 * n1 / (w1 * n1 + w2 * n2), atol=0.005)
+    assert abs(counts[:n1].mean() - p[0]) < 1e-4 and abs(counts[n1:].mean() - p[1]) < 1e-4
+    assert (counts > 0).all()
+
+
+def test_chunk_padding():
+    ci, pad = train_bc.chunk_index(np.array([0, 0, 0, 1, 1]), 4)
+    assert ci.tolist()[1] == [1, 2, 2, 2] and pad.tolist()[1] == [False, False, True, True]
+    assert ci.tolist()[3] == [3, 4, 4, 4]
+
+
+def test_checkpoint_round_trip_and_corruption(trained, tmp_path):
+    pol = pm.load(str(trained / "policy"))
+    pol.save(str(tmp_path / "p"))
+    pol2 = pm.load(str(tmp_path / "p"))
+    feats = np.zeros((2, 49), np.float32)
+    assert np.array_equal(pol.sample(feats, TASKS[:2], 3, seed=1),
+                          pol2.sample(feats, TASKS[:2], 3, seed=1))
+    cfg = json.loads((tmp_path / "p" / "config.json").read_text())
+    assert cfg["vocab"] == pm.build_vocab(TASKS) and cfg["info"]["datasets"][0]["sha256"]
+    assert not any(p.name.startswith(".") for p in tmp_path.iterdir())   # no temp leftovers
+    with pytest.raises(pm.CheckpointError, match="no config.json"):
+        pm.load(str(tmp_path / "missing"))
+    w = tmp_path / "p" / "weights.npz"
+    w.write_bytes(w.read_bytes()[:-10])
+    with pytest.raises(pm.CheckpointError, match="sha256"):
+        pm.load(str(tmp_path / "p"))
+    cfg["format_version"] = 99
+    (tmp_path / "p" / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(pm.CheckpointError, match="version 99"):
+        pm.load(str(tmp_path / "p"))

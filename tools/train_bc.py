@@ -1,0 +1,322 @@
+"""Behaviour cloning of the flow-matching chunk policy (policy/model.py) on dataset files.
+
+    .venv/bin/python tools/train_bc.py --data runs/demos.rsd.zst:1,runs/steergen.rsd.zst:3 --out ckpt/base
+
+Co-training: --data is PATH[:WEIGHT],... (weight 1 if omitted). Every training example is an
+i.i.d. draw in which frame f of dataset i has probability w_i / sum_j (w_j N_j) (N_j = frames of
+dataset j), so dataset i's total share is w_i N_i / sum_j w_j N_j: a weight is a per-frame
+multiplier, not a per-dataset share. Target of frame s: actions s..s+9 of its episode; past the
+episode end the chunk is padded (--pad hold: zero motion, the last gripper command kept; --pad
+repeat: the last action repeated). AdamW, linear warm-up then cosine decay to lr*min_lr_ratio,
+EMA of the weights (saved as the policy). Deterministic: torch.manual_seed(seed) for the init,
+a numpy Generator(seed) for frames, noise and flow times, fixed torch threads.
+--out DIR gets DIR/policy (the EMA policy, model.load-able), DIR/state-<step> (weights, EMA,
+AdamW moments, RNG state, loss history; npz + json, atomic) every --ckpt-every steps and at the
+end, DIR/loss.csv and DIR/loss.png. Re-running the same command resumes from the newest state
+and ends with weights identical to an uninterrupted run; a different configuration is refused.
+stdout: one JSON summary line; stderr: progress and diagnostics.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import shutil
+import signal
+import sys
+import threading
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tools"))
+sys.path.insert(0, str(ROOT))
+import cli  # noqa: E402
+import dataset  # noqa: E402
+import lcmlog  # noqa: E402
+import png  # noqa: E402
+from policy import model as pm  # noqa: E402
+
+STATE_FORMAT, STATE_VERSION = "resteer-bc-state", 1
+RUNTIME = ("out", "stop_at", "ckpt_every", "progress")   # do not change the result
+
+
+@dataclass
+class Args:
+    data: str = ""              # dataset files with co-training weights: a.rsd.zst:1,b.rsd.zst:3
+    out: str = ""               # output directory (policy/, state-*/, loss.csv, loss.png)
+    steps: int = 20000          # optimizer steps
+    batch: int = 256            # examples per step
+    lr: float = 3e-4            # peak learning rate
+    min_lr_ratio: float = 0.1   # final learning rate / peak of the cosine schedule
+    warmup: int = 500           # linear warm-up steps
+    weight_decay: float = 1e-4  # AdamW weight decay
+    ema: float = 0.999          # EMA decay of the saved weights
+    t_dist: str = "beta"        # flow time distribution: beta (pi0, favours noisy t) or uniform
+    pad: str = "hold"           # chunk padding past the episode end: hold or repeat
+    hidden: int = 256           # velocity MLP width
+    layers: int = 3             # velocity MLP hidden layers
+    seed: int = 0               # seed of the init, frame order, noise and flow times
+    threads: int = 1            # torch threads (part of the result: fixed for determinism)
+    ckpt_every: int = 1000      # steps between resumable checkpoints
+    stop_at: int = 0            # checkpoint and stop after this step (0: run to --steps)
+    progress: bool = True       # progress bar on stderr
+
+
+def parse_data(spec: str) -> list[tuple[str, float]]:
+    out = []
+    for item in filter(None, (s.strip() for s in spec.split(","))):
+        path, _, w = item.rpartition(":") if ":" in item else (item, "", "1")
+        try:
+            weight = float(w)
+        except ValueError:
+            raise cli.UserError(f"--data {item!r}: weight {w!r} is not a number") from None
+        if not (math.isfinite(weight) and weight >= 0):
+            raise cli.UserError(f"--data {item!r}: weight must be finite and >= 0")
+        out.append((path, weight))
+    if not out:
+        raise cli.UserError("--data is required (PATH[:WEIGHT],...)")
+    if sum(w for _, w in out) <= 0:
+        raise cli.UserError("--data: all weights are 0")
+    return out
+
+
+def frame_probabilities(sizes, weights) -> np.ndarray:
+    """Per-dataset probability of ONE frame: w_i / sum_j (w_j N_j)."""
+    n, w = np.asarray(sizes, np.float64), np.asarray(weights, np.float64)
+    return w / float(np.sum(w * n))
+
+
+def chunk_index(episode: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+    """(N, horizon) frame indices of each chunk clipped to the episode end, and a mask of the
+    padded entries. Frames of an episode must be contiguous."""
+    n = len(episode)
+    starts = np.r_[0, np.nonzero(np.diff(episode))[0] + 1]
+    if len(np.unique(episode)) != len(starts):
+        raise ValueError("frames of an episode are not contiguous")
+    last = np.repeat(np.r_[starts[1:], n] - 1, np.diff(np.r_[starts, n]))
+    raw = np.arange(n)[:, None] + np.arange(horizon)[None]
+    return np.minimum(raw, last[:, None]), raw > last[:, None]
+
+
+def load_data(specs, horizon: int):
+    """Concatenated training arrays of all datasets plus per-dataset info."""
+    feats, acts, cidx, pads, texts, frame_text, infos = [], [], [], [], [], [], []
+    off = 0
+    for path, w in specs:
+        try:
+            a, meta = dataset.load(path)
+            with open(path, "rb") as f:
+                digest = hashlib.sha256(f.read()).hexdigest()
+        except (OSError, ValueError) as e:
+            raise cli.UserError(f"{path}: {e}") from None
+        tasks, tid = meta.get("task_instructions", []), a["task_id"].astype(np.int64)
+        if tid.min() < 0 or tid.max() >= len(tasks) or not all(tasks[t] for t in np.unique(tid)):
+            raise cli.UserError(f"{path}: frames with a task id without an instruction")
+        try:
+            f = pm.features(a)
+            ci, pad = chunk_index(a["episode"], horizon)
+        except ValueError as e:
+            raise cli.UserError(f"{path}: {e}") from None
+        for s in tasks:
+            if s and s not in texts:
+                texts.append(s)
+        feats.append(f)
+        acts.append(a["action"].astype(np.float32))
+        cidx.append(ci + off)
+        pads.append(pad)
+        frame_text.append(np.array([texts.index(s) if s else -1 for s in tasks])[tid])
+        infos.append({"path": path, "sha256": digest, "frames": len(f), "weight": w,
+                      "episodes": int(len(np.unique(a["episode"])))})
+        off += len(f)
+    if len({x.shape[1] for x in feats}) > 1:
+        raise cli.UserError("datasets have different observation layouts (feature sizes "
+                            f"{[x.shape[1] for x in feats]})")
+    cat = np.concatenate
+    return cat(feats), cat(acts), cat(cidx), cat(pads), texts, cat(frame_text), infos
+
+
+class Sampler:
+    """i.i.d. frames: dataset i with probability w_i N_i / sum w_j N_j, then uniform in it."""
+
+    def __init__(self, infos):
+        n = np.array([d["frames"] for d in infos], np.float64)
+        share = frame_probabilities(n, [d["weight"] for d in infos]) * n
+        self.cdf, self.n = np.cumsum(share), n.astype(np.int64)
+        self.off = np.r_[0, np.cumsum(self.n)[:-1]]
+
+    def __call__(self, rng: np.random.Generator, b: int) -> np.ndarray:
+        d = np.minimum(np.searchsorted(self.cdf, rng.random(b) * self.cdf[-1], side="right"),
+                       len(self.n) - 1)
+        return self.off[d] + np.minimum((rng.random(b) * self.n[d]).astype(np.int64), self.n[d] - 1)
+
+
+def lr_at(step: int, a: Args) -> float:
+    """Learning rate of (0-based) step: linear warm-up, cosine decay to lr * min_lr_ratio."""
+    if step < a.warmup:
+        return a.lr * (step + 1) / a.warmup
+    p = (step - a.warmup) / max(1, a.steps - a.warmup)
+    lo = a.lr * a.min_lr_ratio
+    return lo + 0.5 * (a.lr - lo) * (1 + math.cos(math.pi * min(1.0, p)))
+
+
+def plot(path: str, losses: np.ndarray) -> None:
+    """A tiny log-scale line plot of the loss curve (tools/png.py)."""
+    h, w, m = 240, 480, 10
+    img = np.full((h, w, 3), 255, np.uint8)
+    img[h - m, m:w - m] = img[m:h - m, m] = 160
+    y = np.log10(np.maximum(losses, 1e-8))
+    if len(y) < 2:
+        return lcmlog.write_atomic(path, png.encode(img))
+    xs = np.linspace(m, w - m - 1, 4 * (w - 2 * m))
+    ys = np.interp(xs, np.linspace(m, w - m - 1, len(y)), y)
+    lo, hi = ys.min(), max(ys.max(), ys.min() + 1e-6)
+    py = (h - m - 1 - (ys - lo) / (hi - lo) * (h - 2 * m - 1)).astype(int)
+    img[py, xs.astype(int)] = (200, 30, 30)
+    lcmlog.write_atomic(path, png.encode(img))
+
+
+def save_state(out, step, a, pol, ema, opt, rng, losses, wall, infos) -> None:
+    arr = {}
+    for i, (k, p) in enumerate(pol.named_parameters()):
+        st = opt.state.get(p, {})
+        arr["p/" + k], arr["ema/" + k] = p.detach().numpy(), ema[k].numpy()
+        if st:
+            arr["m/" + k], arr["v/" + k] = st["exp_avg"].numpy(), st["exp_avg_sq"].numpy()
+    arr["losses"] = np.asarray(losses, np.float64)
+    import io
+    buf = io.BytesIO()
+    np.savez(buf, **arr)
+    adam_step = [float(opt.state[p]["step"]) for p in pol.parameters() if p in opt.state]
+    cfg = {"format": STATE_FORMAT, "format_version": STATE_VERSION, "step": step,
+           "train": {k: v for k, v in asdict(a).items() if k not in RUNTIME},
+           "datasets": infos, "rng": rng.bit_generator.state, "adam_step": adam_step,
+           "wall_s": wall}
+    pm.save_dir(os.path.join(out, f"state-{step:08d}"), {"state.npz": buf.getvalue()}, cfg)
+    for d in sorted(Path(out).glob("state-*"))[:-1]:         # keep the newest only
+        shutil.rmtree(d, ignore_errors=True)
+    pol_ema = pm.FlowPolicy(pol.cfg, pol.vocab, pol.instructions, pol.obs_mean, pol.obs_std,
+                            {"train": cfg["train"], "datasets": infos, "step": step})
+    pol_ema.load_state_dict(ema)
+    pol_ema.save(os.path.join(out, "policy"))
+    k = 50
+    rows = ["step,loss,lr"] + [f"{min(i + k, len(losses))},{np.mean(losses[i:i + k]):.6g},"
+                               f"{lr_at(min(i + k, len(losses)) - 1, a):.6g}"
+                               for i in range(0, len(losses), k)]
+    lcmlog.write_atomic(os.path.join(out, "loss.csv"), ("\n".join(rows) + "\n").encode())
+    plot(os.path.join(out, "loss.png"), np.array([np.mean(losses[i:i + k])
+                                                  for i in range(0, len(losses), k)]))
+
+
+def main(a: Args) -> int:
+    if not a.out:
+        raise cli.UserError("--out is required")
+    if a.t_dist not in ("beta", "uniform") or a.pad not in ("hold", "repeat"):
+        raise cli.UserError("--t-dist must be beta|uniform and --pad hold|repeat")
+    if min(a.steps, a.batch, a.ckpt_every, a.threads) < 1 or a.warmup < 0:
+        raise cli.UserError("--steps, --batch, --ckpt-every and --threads must be >= 1")
+    torch.set_num_threads(a.threads)
+    torch.use_deterministic_algorithms(True)
+    specs = parse_data(a.data)
+    cfg0 = pm.ModelConfig(hidden=a.hidden, layers=a.layers)
+    feats, acts, cidx, pads, texts, ftext, infos = load_data(specs, cfg0.horizon)
+    sampler = Sampler(infos)
+    probs = frame_probabilities([d["frames"] for d in infos], [d["weight"] for d in infos])
+    wf = np.repeat(probs, [d["frames"] for d in infos])[:, None]    # stats of the training mix
+    mean = (wf * feats).sum(0) / wf.sum()
+    std = np.sqrt((wf * (feats - mean) ** 2).sum(0) / wf.sum())
+    cfg0.obs_dim = feats.shape[1]
+    torch.manual_seed(a.seed)
+    pol = pm.FlowPolicy(cfg0, pm.build_vocab(texts), texts, mean, std)
+    tokens = torch.from_numpy(pol.tokenize(texts))
+    obs_n = pol.normalize(feats)
+    opt = torch.optim.AdamW(pol.parameters(), lr=a.lr, weight_decay=a.weight_decay, foreach=False)
+    ema = {k: v.detach().clone() for k, v in pol.state_dict().items()}
+    rng, step, losses, wall = np.random.default_rng(a.seed), 0, [], 0.0
+    train = {k: v for k, v in asdict(a).items() if k not in RUNTIME}
+    states = sorted(Path(a.out).glob("state-*"))
+    if states:
+        try:
+            scfg, files = pm.read_dir(str(states[-1]), STATE_FORMAT, STATE_VERSION)
+        except pm.CheckpointError as e:
+            raise cli.UserError(f"cannot resume: {e}") from None
+        diff = sorted(k for k in set(train) | set(scfg["train"])
+                      if train.get(k) != scfg["train"].get(k))
+        if diff or scfg["datasets"] != infos:
+            raise cli.UserError(f"{a.out} holds a run with another configuration "
+                                f"({', '.join(diff) or 'datasets'} differ); use a new --out")
+        z = files["state.npz"]
+        with torch.no_grad():
+            for k, p in pol.named_parameters():
+                p.copy_(torch.from_numpy(z["p/" + k]))
+                ema[k] = torch.from_numpy(z["ema/" + k].copy())
+                if "m/" + k in z:
+                    opt.state[p] = {"step": torch.tensor(scfg["adam_step"][0]),
+                                    "exp_avg": torch.from_numpy(z["m/" + k].copy()),
+                                    "exp_avg_sq": torch.from_numpy(z["v/" + k].copy())}
+        rng.bit_generator.state = scfg["rng"]
+        step, losses, wall = scfg["step"], z["losses"].tolist(), scfg["wall_s"]
+        print(f"resuming {a.out} at step {step}", file=sys.stderr)
+    stop = [False]
+    old_handler = None
+    if threading.current_thread() is threading.main_thread():
+        old_handler = signal.signal(signal.SIGINT, lambda *_: stop.__setitem__(0, True))
+    end = min(a.steps, a.stop_at) if a.stop_at > 0 else a.steps
+    t0, s0, last_print = time.time(), step, 0.0
+    hz = cfg0.horizon * cfg0.action_dim
+    try:
+        while step < end and not stop[0]:
+            idx = sampler(rng, a.batch)
+            x1 = acts[cidx[idx]]
+            if a.pad == "hold":
+                x1[..., :6][pads[idx]] = 0.0
+            x1 = torch.from_numpy(x1.reshape(a.batch, hz))
+            x0 = torch.from_numpy(rng.standard_normal((a.batch, hz), np.float32))
+            t = (0.999 * (1 - rng.beta(1.5, 1.0, a.batch)) if a.t_dist == "beta"
+                 else rng.random(a.batch))
+            for g in opt.param_groups:
+                g["lr"] = lr_at(step, a)
+            loss = pol.loss(obs_n[idx], tokens[ftext[idx]], x1, x0,
+                            torch.from_numpy(t.astype(np.float32)))
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            step += 1
+            d = min(a.ema, (1 + step) / (10 + step))
+            with torch.no_grad():
+                for k, v in pol.state_dict().items():
+                    ema[k].mul_(d).add_(v, alpha=1 - d)
+            losses.append(float(loss.detach()))
+            now = time.time()
+            if a.progress and (now - last_print > 0.5 or step == end):
+                last_print, rate = now, (step - s0) / max(now - t0, 1e-9)
+                bar = "#" * int(30 * step / a.steps)
+                print(f"\r[{bar:<30}] {step}/{a.steps} loss {np.mean(losses[-50:]):.4f} "
+                      f"{rate:.1f} steps/s eta {(end - step) / max(rate, 1e-9):.0f}s",
+                      end="", file=sys.stderr, flush=True)
+            if step % a.ckpt_every == 0 or step == end or stop[0]:
+                save_state(a.out, step, a, pol, ema, opt, rng, losses,
+                           wall + time.time() - t0, infos)
+    finally:
+        if old_handler is not None:
+            signal.signal(signal.SIGINT, old_handler)
+        if a.progress:
+            print(file=sys.stderr)
+    if stop[0]:
+        raise KeyboardInterrupt
+    wall += time.time() - t0
+    print(json.dumps({"steps": step, "final_loss": float(np.mean(losses[-50:])) if losses else None,
+                      "wall_time_s": round(wall, 2), "steps_per_s_this_run":
+                      round((step - s0) / max(time.time() - t0, 1e-9), 2),
+                      "frames": {d["path"]: d["frames"] for d in infos},
+                      "params": pol.num_params(), "policy": os.path.join(a.out, "policy")}))
+    return 0
+
+
+if __name__ == "__main__":
+    cli.run(main, Args, __doc__)
