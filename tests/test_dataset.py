@@ -1,7 +1,6 @@
 """The dataset format (tools/dataset.py) and the log converter (tools/log_to_dataset.py):
 synthetic logs with every field filled, damaged logs, determinism, --only-success,
 and one real episode recorded from the sim daemon."""
-import hashlib
 import subprocess
 import sys
 
@@ -144,8 +143,8 @@ def test_converter_frames_labels_stages_and_republished_steps(tmp_path, capsys):
     assert arr["task_success"].dtype == bool and arr["source"].dtype == np.int8
     assert meta["object_names"] == ["bowl", "plate"] and meta["fixture_joint_names"] == ["top", "knob"]
     assert meta["task_instructions"] == T3 and meta["task_names"][0] == "open_middle_drawer"
-    sha = hashlib.sha256((tmp_path / "logs" / "b.lcmlog.zst").read_bytes()).hexdigest()
-    assert meta["files"][0] == {"name": "b.lcmlog.zst", "sha256": sha, "damage": None}
+    assert meta["files"][0]["name"] == "b.lcmlog.zst" and meta["files"][0]["damage"] is None
+    assert meta["files"][0]["lcm_events"] > 0
     assert meta["options"] == {"source": "demo", "only_success": False} and meta["dropped"] == []
     out = subprocess.run([sys.executable, str(ROOT / "tools" / "dataset.py"), str(tmp_path / "out.rsd.zst")],
                          capture_output=True, text=True, check=True).stdout
@@ -196,9 +195,8 @@ def test_same_logs_give_byte_identical_datasets(tmp_path):
     assert (tmp_path / "a.rsd.zst").read_bytes() == (tmp_path / "b.rsd.zst").read_bytes()
     a2, m2 = convert(tmp_path, [tmp_path / "r2"], "c.rsd.zst")
     assert a1.keys() == a2.keys() and all(np.array_equal(a1[k], a2[k]) for k in a1)
-    assert [f["sha256"] for f in m1["files"]] != [f["sha256"] for f in m2["files"]]
-    m1.pop("files"), m2.pop("files")
-    assert m1 == m2, "only the input checksums may differ"
+    assert m1 == m2
+    assert (tmp_path / "a.rsd.zst").read_bytes() == (tmp_path / "c.rsd.zst").read_bytes()
 
 
 def test_only_success(tmp_path):

@@ -14,7 +14,6 @@ stdout: the path written; stderr: warnings, dropped episodes, a summary line.
 """
 from __future__ import annotations
 
-import hashlib
 import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -69,11 +68,6 @@ def find_logs(inputs: list[str]) -> list[tuple[str, str]]:
         else:
             raise UserError(f"{inp}: no such file or directory")
     return sorted(found.items())
-
-
-def sha256(path: str) -> str:
-    with open(path, "rb") as f:
-        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 def read_episodes(path: str, stats: dict, infos: dict, progress: str | None, on_close) -> str | None:
@@ -240,8 +234,10 @@ def convert(args: Args) -> tuple[dict, dict]:
     for i, (path, name) in enumerate(logs):
         tag = f"[{i + 1}/{len(logs)}] {name}" if args.progress else None
         recs: list[dict] = []
+        n0 = stats["lcm_events"]
         damage = read_episodes(path, stats, infos, tag, lambda ep: recs.append(summarize(ep, source)))
-        files.append({"name": name, "sha256": sha256(path), "damage": damage})
+        # no file checksum: logs hold wall-clock utimes, and the same seeds must give the same bytes
+        files.append({"name": name, "lcm_events": stats["lcm_events"] - n0, "damage": damage})
         if damage:
             print(f"warning: {damage}", file=sys.stderr)
         for r in sorted(recs, key=lambda r: (r["key"], r["order"])):  # not in bus order

@@ -1,0 +1,189 @@
+"""Policy process: observations in, action chunks out; action samples for the CMI scorer.
+
+    build/resteer-sim --envs 8 --threads 2 &
+    .venv/bin/python tools/serve_policy.py --checkpoint ckpt/base &
+    .venv/bin/python tools/serve_policy.py --backend openpi --host gpu-box --port 8000 &
+
+Reactive and stateless about instructions: whenever an observation says an env has
+no queued actions (episode start, after --n-execute actions, right after a switch),
+it infers a chunk under the observation's instruction. Observations that arrive
+together are batched across envs. The noise of each chunk is seeded from (--seed,
+layout seed, step, instruction), so rollouts do not depend on batching or timing.
+It also answers action_sample_request_t (N chunks per instruction at one state).
+Bad input (NaN observations, unknown instructions, malformed requests) gets one
+stderr line and an ERROR event, and the process keeps serving everyone else.
+"""
+from __future__ import annotations
+
+import sys
+import time
+import zlib
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from cli import UserError
+from simbus import ACTION, EVENT, OBS, SAMPLE_REPLY, SAMPLE_REQUEST, Bus, now_us
+
+from resteer import (action_chunk_t, action_sample_reply_t, action_sample_request_t, event_t,
+                     observation_t)
+
+
+@dataclass
+class Args:
+    checkpoint: str = "ckpt/base"  # local policy checkpoint directory
+    backend: str = "local"         # local | openpi
+    host: str = "localhost"        # openpi policy server host
+    port: int = 8000               # openpi policy server port
+    openpi_map: str = ""           # JSON file mapping openpi keys to our fields ("" = LIBERO map)
+    lcm_url: str = ""              # LCM provider ("" = LCM default)
+    sim_id: str = ""               # serve only this sim ("" = every sim on the bus)
+    n_execute: int = 5             # actions of each chunk the sim executes before asking again
+    seed: int = 0                  # sampling seed
+    policy_id: str = "policy"      # our id in events and sample replies
+    threads: int = 1               # torch threads
+    run_s: float = 0.0             # exit after this many seconds (0 = until killed)
+
+
+def row_seed(seed: int, o) -> int:
+    """Seed of one observation's chunk: independent of batching, env and sim."""
+    base = o.layout_seed if o.layout_seed >= 0 else o.episode_id
+    return zlib.crc32(f"{seed}|{base}|{o.step}|{o.instruction}".encode()) & 0x7FFFFFFF
+
+
+class LocalBackend:
+    def __init__(self, checkpoint: str, threads: int):
+        import torch
+        from policy import model as pm
+        torch.set_num_threads(threads)
+        try:
+            self.model = pm.load(checkpoint)
+        except (OSError, ValueError) as e:
+            raise UserError(f"cannot load checkpoint {checkpoint}: {e}") from None
+        self.model.eval()
+        self.pm, self.torch = pm, torch
+        cfg = self.model.cfg
+        self.shape = (cfg.horizon, cfg.action_dim)
+
+    def chunks(self, obs: list, seeds: list[int]) -> np.ndarray:
+        """(B, horizon, dim) for observations (raises ValueError/UnknownInstruction)."""
+        feats = self.pm.features(self.pm.obs_batch(obs))
+        tokens = self.model.tokenize([o.instruction for o in obs])
+        h, a = self.shape
+        noise = self.torch.stack([self.torch.randn(1, h * a, generator=self.torch.Generator().manual_seed(s))
+                                  for s in seeds])
+        return self.model.sample(feats, tokens, n=1, noise=noise)[:, 0]
+
+    def samples(self, o, instructions: list[str], n: int, seed: int) -> np.ndarray:
+        """(L, n, horizon, dim): n chunks per instruction at observation o, one batched call."""
+        feats = np.repeat(self.pm.features(self.pm.obs_batch([o])), len(instructions), axis=0)
+        tokens = self.model.tokenize(instructions)
+        return self.model.sample(feats, tokens, n=n, seed=seed)
+
+
+class Server:
+    def __init__(self, args: Args, bus: Bus, backend):
+        self.args, self.bus, self.backend = args, bus, backend
+        self.pending: dict = {}       # (sim, env) -> latest observation needing a chunk
+        self.answered: dict = {}      # (sim, env) -> (episode, step, instruction)
+        self.reported: set = set()    # (sim, env, episode, what): errors said once per episode
+        self.n_chunks = self.n_samples = self.n_errors = 0
+
+    def error(self, o, what: str, msg: str) -> None:
+        key = (o.sim_id, o.env_id, o.episode_id, what) if o is not None else None
+        if key in self.reported:
+            return
+        if key:
+            self.reported.add(key)
+        self.n_errors += 1
+        print(f"{self.args.policy_id}: error: {msg}", file=sys.stderr)
+        e = event_t()
+        e.utime, e.sim_id, e.type, e.message = now_us(), self.args.policy_id, event_t.ERROR, msg
+        e.env_id = o.env_id if o is not None else -1
+        e.episode_id = o.episode_id if o is not None else -1
+        e.step = o.step if o is not None else -1
+        e.request_id, e.end_reason, e.instruction, e.success, e.success_step, e.n_tasks = -1, 0, "", False, -1, 0
+        self.bus.publish(EVENT, e)
+
+    def on_obs(self, ch, o) -> None:
+        if (self.args.sim_id and o.sim_id != self.args.sim_id) or o.queued_actions or o.episode_over:
+            return
+        if self.answered.get((o.sim_id, o.env_id)) == (o.episode_id, o.step, o.instruction):
+            return
+        self.pending[(o.sim_id, o.env_id)] = o
+
+    def flush(self) -> None:
+        """Infer one batch for every env waiting for a chunk."""
+        if not self.pending:
+            return
+        obs = list(self.pending.values())
+        self.pending.clear()
+        try:
+            out = self.backend.chunks(obs, [row_seed(self.args.seed, o) for o in obs])
+            good = list(zip(obs, out))
+        except ValueError:  # find the bad rows, serve the rest
+            good = []
+            for o in obs:
+                try:
+                    good.append((o, self.backend.chunks([o], [row_seed(self.args.seed, o)])[0]))
+                except ValueError as e:
+                    self.error(o, "obs", f"env {o.sim_id}/{o.env_id} step {o.step}: {e}")
+        for o, chunk in good:
+            c = action_chunk_t()
+            c.utime = now_us()
+            c.sim_id, c.env_id, c.episode_id, c.obs_step = o.sim_id, o.env_id, o.episode_id, o.step
+            c.instruction, c.action_space = o.instruction, action_chunk_t.EEF_DELTA
+            c.horizon, c.dim = chunk.shape
+            c.actions = chunk.tolist()
+            c.n_execute = min(self.args.n_execute, c.horizon)
+            self.bus.publish(ACTION, c)
+            self.answered[(o.sim_id, o.env_id)] = (o.episode_id, o.step, o.instruction)
+            self.n_chunks += 1
+
+    def on_sample_request(self, ch, r) -> None:
+        rep = action_sample_reply_t()
+        rep.utime, rep.responder, rep.request_id = now_us(), self.args.policy_id, r.request_id
+        rep.action_space, rep.error = action_chunk_t.EEF_DELTA, ""
+        rep.n_instructions, rep.instructions, rep.n_samples = r.n_instructions, list(r.instructions), r.n_samples
+        rep.horizon, rep.dim, rep.n_values, rep.actions = 0, 0, 0, []
+        try:
+            if not 1 <= r.n_samples <= 4096 or not 1 <= r.n_instructions <= 256:
+                raise ValueError(f"n_samples {r.n_samples} / n_instructions {r.n_instructions} out of range")
+            a = self.backend.samples(r.observation, list(r.instructions), r.n_samples, r.seed)
+            rep.horizon, rep.dim = a.shape[2], a.shape[3]
+            rep.actions = a.astype(np.float32).ravel().tolist()
+            rep.n_values = len(rep.actions)
+            self.n_samples += 1
+        except ValueError as e:
+            rep.error = str(e)
+            self.error(None, "sample", f"sample request {r.request_id} from {r.requester}: {e}")
+        self.bus.publish(SAMPLE_REPLY, rep)
+
+
+def main(args: Args) -> int:
+    if args.backend == "local":
+        backend = LocalBackend(args.checkpoint, args.threads)
+    elif args.backend == "openpi":
+        from openpi_backend import OpenpiBackend
+        backend = OpenpiBackend(args)
+    else:
+        raise UserError(f"unknown backend '{args.backend}' (local, openpi)")
+    bus = Bus(args.lcm_url)
+    srv = Server(args, bus, backend)
+    bus.subscribe(OBS, observation_t, srv.on_obs)
+    bus.subscribe(SAMPLE_REQUEST, action_sample_request_t, srv.on_sample_request, queue_capacity=100)
+    print(f"{args.policy_id}: serving {args.backend} policy ({asdict(args)})", file=sys.stderr)
+    t_end = time.time() + args.run_s if args.run_s > 0 else float("inf")
+    while time.time() < t_end:
+        if bus.handle(0.05):
+            while bus.handle(0.0):  # drain what arrived together, then infer one batch
+                pass
+        srv.flush()
+    print(f"{args.policy_id}: {srv.n_chunks} chunks, {srv.n_samples} sample replies, "
+          f"{srv.n_errors} errors", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    from cli import run
+    run(main, Args, __doc__)
