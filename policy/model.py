@@ -20,6 +20,7 @@ loaded with allow_pickle=False). Written to a temp directory and renamed into pl
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import math
 import os
@@ -238,7 +239,6 @@ class FlowPolicy(nn.Module):
 
     def num_params(self) -> int:
         return sum(p.numel() for p in self.parameters())
-
     # ---- checkpoint
     def config_json(self) -> dict:
         return {"format": FORMAT, "format_version": FORMAT_VERSION, "model": asdict(self.cfg),
@@ -252,7 +252,6 @@ class FlowPolicy(nn.Module):
         save_dir(path, {WEIGHTS: self.weights_npz()}, self.config_json())
 
     def weights_npz(self) -> bytes:
-        import io
         buf = io.BytesIO()
         np.savez(buf, **{k: v.detach().cpu().numpy().astype(np.float32)
                          for k, v in self.state_dict().items()})
@@ -313,7 +312,6 @@ def read_dir(path: str, fmt: str, version: int) -> tuple[dict, dict]:
             raise CheckpointError(f"{fpath}: missing or unreadable: {e}") from None
         if hashlib.sha256(data).hexdigest() != digest:
             raise CheckpointError(f"{fpath}: sha256 mismatch (corrupt or partially written)")
-        import io
         try:
             with np.load(io.BytesIO(data), allow_pickle=False) as z:
                 arrays[name] = {k: z[k] for k in z.files}

@@ -49,7 +49,7 @@ using resteer::sim_info_t;
 struct Options {
   std::string lcm_url, scene = "libero_goal", scene_dir, sim_id, cameras;
   int envs = 1, threads = 1, camera_size = 128, jpeg_quality = 90;
-  double realtime_hz = 0, camera_hz = 0, info_hz = 1;
+  double realtime_hz = 0, camera_hz = 0, info_hz = 1, republish_s = 1.0;
   bool verbose = false;
   long bench_raw_steps = 0;
 };
@@ -70,6 +70,7 @@ static void usage(const char* prog) {
                "  --camera-size PX    128                square image size\n"
                "  --jpeg-quality Q    90                 JPEG quality; 0 publishes raw RGB\n"
                "  --info-hz HZ        1                  heartbeat rate (wall clock)\n"
+               "  --republish-s S     1                  lock-step: re-publish the observation of an env waiting this long\n"
                "  --verbose                              also report stale (late) chunks on stderr\n"
                "  --bench-raw-steps N 0                  print the raw mj_step rate of the scene and exit\n",
                prog);
@@ -169,6 +170,7 @@ struct Env {
   bool stalled = false, was_stalled = false;
   std::string step_error;  // set by a failed physics step
   int bad_qacc = 0;
+  int64_t waiting_since_us = 0;
 };
 
 class Daemon {
@@ -246,8 +248,9 @@ class Daemon {
         for (auto& e : envs_)
           if (e.status == sim_info_t::ENV_WARMUP || (e.status == sim_info_t::ENV_RUNNING && !e.queue.empty()))
             ready.push_back(e.id);
+        republish_waiting();
         if (ready.empty()) {
-          wait_bus(next_info - now_us());
+          wait_bus(std::min(next_info, next_republish_ - 1) - now_us() + 1);
           continue;
         }
       }
@@ -377,6 +380,20 @@ class Daemon {
                                  : event_t::END_SUCCESS);
   }
 
+  // Lock-step: an env that has waited --republish-s for a chunk gets its observation again,
+  // so a policy that was restarted (or a lost datagram) does not stall it forever.
+  void republish_waiting() {
+    int64_t t = now_us();
+    if (t < next_republish_) return;
+    const int64_t period_us = int64_t(o_.republish_s * 1e6);
+    next_republish_ = t + period_us / 4;
+    for (auto& e : envs_)
+      if (e.status == sim_info_t::ENV_RUNNING && e.queue.empty() && t - e.waiting_since_us >= period_us) {
+        publish_obs(e, false, false);
+        e.waiting_since_us = t;
+      }
+  }
+
   void start_running(Env& e, int8_t type, const std::string& msg) {
     e.status = sim_info_t::ENV_RUNNING;
     e.last_action = Action{};
@@ -451,8 +468,9 @@ class Daemon {
     }
   }
 
-  void publish_obs(Env& e, bool over) {
+  void publish_obs(Env& e, bool over, bool fresh = true) {
     const mjData* d = e.d;
+    e.waiting_since_us = now_us();
     resteer::observation_t o;
     o.utime = now_us();
     o.sim_id = o_.sim_id;
@@ -499,6 +517,7 @@ class Daemon {
     o.first_success_step = e.first_success;
     fill_state(d, o.state);
     lcm_.publish("RESTEER_OBS", &o);
+    if (!fresh) return;
     steps_total_++;
     publish_images(e);
   }
@@ -843,7 +862,7 @@ class Daemon {
   Renderer renderer_;
   std::vector<std::pair<std::string, int>> cams_;
   bool shutdown_ = false;
-  int64_t steps_total_ = 0, rejected_ = 0, stale_ = 0;
+  int64_t steps_total_ = 0, rejected_ = 0, stale_ = 0, next_republish_ = 0;
 };
 
 int main(int argc, char** argv) {
@@ -856,6 +875,7 @@ int main(int argc, char** argv) {
                               {"jpeg-quality", required_argument, 0, 'q'}, {"info-hz", required_argument, 0, 'I'},
                               {"verbose", no_argument, 0, 'v'},         {"help", no_argument, 0, 'h'},
                               {"bench-raw-steps", required_argument, 0, 'B'},
+                              {"republish-s", required_argument, 0, 'R'},
                               {0, 0, 0, 0}};
   auto num = [&](const char* name, const char* s, double lo, double hi) {
     char* end = nullptr;
@@ -881,6 +901,7 @@ int main(int argc, char** argv) {
       case 'q': o.jpeg_quality = int(num("jpeg-quality", optarg, 0, 100)); break;
       case 'I': o.info_hz = num("info-hz", optarg, 0.01, 100); break;
       case 'v': o.verbose = true; break;
+      case 'R': o.republish_s = num("republish-s", optarg, 0.05, 3600); break;
       case 'B': o.bench_raw_steps = long(num("bench-raw-steps", optarg, 1, 1e9)); break;
       case 'h': usage(argv[0]); return 0;
       default: usage(argv[0]); return 2;

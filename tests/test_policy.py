@@ -117,6 +117,23 @@ def test_features_dataset_and_live_agree(data):
     assert np.array_equal(pm.features(one)[0], f[4])
 
 
+def test_features_from_observation_messages(data):
+    from resteer import observation_t
+    arrays, _ = dataset.load(str(data[0] / "a.rsd.zst"))
+    msgs = []
+    for i in (0, 7, 30):
+        o = observation_t()
+        o.n_objects, o.n_fixtures, o.n_fixture_joints = 4, 3, 4
+        o.object_names, o.fixture_names, o.fixture_joint_names = ["o"] * 4, ["f"] * 3, ["j"] * 4
+        o.eef_pos, o.eef_quat = arrays["eef_pos"][i].tolist(), arrays["eef_quat"][i].tolist()
+        o.gripper_opening_m = float(arrays["gripper_opening_m"][i])
+        o.object_pose = arrays["object_pose"][i].tolist()
+        o.fixture_pose = arrays["fixture_pose"][i].tolist()
+        o.fixture_joint_pos = arrays["fixture_joint_pos"][i].tolist()
+        msgs.append(observation_t.decode(o.encode()))
+    assert np.array_equal(pm.features(pm.obs_batch(msgs)), pm.features(arrays)[[0, 7, 30]])
+
+
 def test_unknown_instruction(trained):
     pol = pm.load(str(trained / "policy"))
     with pytest.raises(pm.UnknownInstruction) as e:

@@ -42,7 +42,7 @@ class Expert:
     def __init__(self, randomize: bool = False, seed: int = 0):
         self.randomize, self.seed = randomize, seed
         self.drivers: dict = {}      # (sim, env) -> (episode key, state dict)
-        self.answered: dict = {}     # (sim, env) -> (episode, step, instruction) last answered
+        self.answered: dict = {}     # (sim, env) -> ((episode, step, instruction), chunk) last answer
         self.refused: set = set()
 
     def _state(self, o) -> dict:
@@ -63,8 +63,9 @@ class Expert:
         if o.queued_actions or o.episode_over:
             return None
         mark = (o.episode_id, o.step, o.instruction)
-        if self.answered.get((o.sim_id, o.env_id)) == mark:
-            return None
+        last = self.answered.get((o.sim_id, o.env_id))
+        if last and last[0] == mark:  # a re-published observation: the same answer again
+            return last[1]
         name = BY_INSTRUCTION.get(o.instruction)
         if name is None:
             if (o.sim_id, o.env_id, o.episode_id) not in self.refused:
@@ -73,7 +74,6 @@ class Expert:
                       f"(env {o.sim_id}/{o.env_id}); known: {', '.join(BY_INSTRUCTION)}", file=sys.stderr)
             return None
         a = np.clip(waypoints.action(name, obs_dict(o), self._state(o)), -1, 1)
-        self.answered[(o.sim_id, o.env_id)] = mark
         c = action_chunk_t()
         c.utime = now_us()
         c.sim_id, c.env_id, c.episode_id, c.obs_step = o.sim_id, o.env_id, o.episode_id, o.step
@@ -81,6 +81,7 @@ class Expert:
         c.action_space = action_chunk_t.EEF_DELTA
         c.horizon, c.dim, c.n_execute = 1, 7, 1
         c.actions = [[float(v) for v in a]]
+        self.answered[(o.sim_id, o.env_id)] = (mark, c)
         return c
 
     def done(self, o) -> bool:

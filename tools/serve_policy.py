@@ -85,7 +85,6 @@ class Server:
     def __init__(self, args: Args, bus: Bus, backend):
         self.args, self.bus, self.backend = args, bus, backend
         self.pending: dict = {}       # (sim, env) -> latest observation needing a chunk
-        self.answered: dict = {}      # (sim, env) -> (episode, step, instruction)
         self.reported: set = set()    # (sim, env, episode, what): errors said once per episode
         self.n_chunks = self.n_samples = self.n_errors = 0
 
@@ -107,8 +106,6 @@ class Server:
 
     def on_obs(self, ch, o) -> None:
         if (self.args.sim_id and o.sim_id != self.args.sim_id) or o.queued_actions or o.episode_over:
-            return
-        if self.answered.get((o.sim_id, o.env_id)) == (o.episode_id, o.step, o.instruction):
             return
         self.pending[(o.sim_id, o.env_id)] = o
 
@@ -137,7 +134,6 @@ class Server:
             c.actions = chunk.tolist()
             c.n_execute = min(self.args.n_execute, c.horizon)
             self.bus.publish(ACTION, c)
-            self.answered[(o.sim_id, o.env_id)] = (o.episode_id, o.step, o.instruction)
             self.n_chunks += 1
 
     def on_sample_request(self, ch, r) -> None:

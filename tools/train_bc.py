@@ -19,6 +19,7 @@ stdout: one JSON summary line; stderr: progress and diagnostics.
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import math
 import os
@@ -189,7 +190,6 @@ def save_state(out, step, a, pol, ema, opt, rng, losses, wall, infos) -> None:
         if st:
             arr["m/" + k], arr["v/" + k] = st["exp_avg"].numpy(), st["exp_avg_sq"].numpy()
     arr["losses"] = np.asarray(losses, np.float64)
-    import io
     buf = io.BytesIO()
     np.savez(buf, **arr)
     adam_step = [float(opt.state[p]["step"]) for p in pol.parameters() if p in opt.state]
@@ -247,7 +247,9 @@ def main(a: Args) -> int:
             raise cli.UserError(f"cannot resume: {e}") from None
         diff = sorted(k for k in set(train) | set(scfg["train"])
                       if train.get(k) != scfg["train"].get(k))
-        if diff or scfg["datasets"] != infos:
+        same = [{k: v for k, v in d.items() if k != "path"} for d in scfg["datasets"]] == \
+            [{k: v for k, v in d.items() if k != "path"} for d in infos]
+        if diff or not same:
             raise cli.UserError(f"{a.out} holds a run with another configuration "
                                 f"({', '.join(diff) or 'datasets'} differ); use a new --out")
         z = files["state.npz"]

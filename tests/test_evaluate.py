@@ -1,0 +1,101 @@
+"""Steerability evaluator: score arithmetic, resume equivalence, and losing a sim
+or the policy process mid-run without losing or changing any result."""
+import json
+import math
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+from conftest import ROOT, bus_url, sim_daemon
+
+import evaluate
+import steer_scores
+
+NAMES = ["a", "b", "c"]
+
+
+def test_score_arithmetic_on_hand_made_records():
+    recs = []
+    # source 0: to b succeeds at k=0 always, at k=5 half the time; to c never; to a (same task) always
+    for r in range(2):
+        recs += [dict(source=0, target=1, k=0, success=True), dict(source=0, target=1, k=5, success=r == 0),
+                 dict(source=0, target=2, k=0, success=False), dict(source=0, target=2, k=5, success=False),
+                 dict(source=0, target=0, k=0, success=True), dict(source=0, target=0, k=5, success=True)]
+    s = steer_scores.summarize(recs, NAMES, [0, 5], {})
+    assert s["steerability_score"] == pytest.approx((1 + 0.5 + 0 + 0) / 4)
+    assert s["score_incl_same_task"] == pytest.approx((1 + 0.5 + 0 + 0 + 1 + 1) / 6)
+    assert s["score_by_switch_step"] == {"0": pytest.approx(0.5), "5": pytest.approx(0.25)}
+    t = s["per_task"]["a"]
+    assert t["score"] == pytest.approx(0.375) and t["single_task_success"] == 1.0
+    assert t["success_rate"]["b"] == {"0": 1.0, "5": 0.5} and t["success_rate"]["a"]["5"] == 1.0
+    assert "b" not in s["per_task"], "sources without rollouts are not reported"
+    assert s["num_rollouts"] == 12 and s["num_cells"] == 6
+    assert s["steerability_score_se"] == pytest.approx(
+        (sum((x - 0.375) ** 2 for x in (1, .5, 0, 0)) / 3) ** .5 / 2)
+    assert math.isnan(steer_scores.summarize([], NAMES, [0], {})["steerability_score"])
+
+
+GRID = dict(sources="3,9", targets="3,9", steps="0:30:10", repeats=1, discover_s=1.5, sim_timeout_s=2.0,
+            stall_timeout_s=20.0)
+
+
+def run_eval(url, out, **kw):
+    args = evaluate.Args(out=str(out), lcm_url=url, **{**GRID, **kw})
+    assert evaluate.main(args) == 0
+    s = json.loads((out / "summary.json").read_text())
+    s["config"].pop("out"), s["config"].pop("lcm_url")
+    return s
+
+
+def expert(url):
+    return subprocess.Popen([sys.executable, str(ROOT / "tools" / "expert.py"), "--lcm-url", url],
+                            stderr=subprocess.DEVNULL)
+
+
+def wait_records(path, n, timeout_s=60):
+    t_end = time.time() + timeout_s
+    while time.time() < t_end:
+        if path.exists() and len(path.read_text().splitlines()) >= n:
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"{path}: fewer than {n} records")
+
+
+def test_resume_and_failures_give_the_uninterrupted_summary(tmp_path):
+    url = bus_url()
+    with sim_daemon(url, "--envs", 2, sim_id="s1"), sim_daemon(url, "--envs", 2, sim_id="s2") as s2:
+        pol = expert(url)
+        try:
+            reference = run_eval(url, tmp_path / "ref")
+            assert reference["num_rollouts"] == 12
+
+            # interrupted run (the evaluator dies mid-run, torn last line), then the same command again
+            out = tmp_path / "resumed"
+            p = subprocess.Popen([sys.executable, str(ROOT / "tools" / "evaluate.py"), "--out", str(out),
+                                  "--lcm-url", url] + [f"--{k.replace('_', '-')}={v}" for k, v in GRID.items()],
+                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            wait_records(out / "rollouts.jsonl", 4)
+            p.kill()
+            p.wait()
+            with open(out / "rollouts.jsonl", "a") as f:
+                f.write('{"source": 3, "tar')
+            assert run_eval(url, out) == reference
+
+            # a sim killed and the policy process restarted mid-run: nothing lost, nothing changed
+            out = tmp_path / "failures"
+            result = {}
+            t = threading.Thread(target=lambda: result.setdefault("s", run_eval(url, out)))
+            t.start()
+            wait_records(out / "rollouts.jsonl", 3)
+            s2.proc.kill()
+            pol.kill()
+            pol.wait()
+            time.sleep(1.5)
+            pol = expert(url)
+            t.join(120)
+            assert result.get("s") == reference
+        finally:
+            pol.kill()
+            pol.wait()
