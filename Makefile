@@ -12,6 +12,17 @@ APT_PKGS := libmujoco-dev libeigen3-dev libopencv-dev libegl-dev libegl-mesa0 li
             libglib2.0-dev pkg-config g++ make iproute2 util-linux tmux
 CXXFLAGS ?= -O2 -g -Wall -Wextra -Wno-unused-parameter
 SIM := $(BUILD)/resteer-sim
+# MuJoCo 2.2.2 library: the PyPI wheel's build (AVX, ~1.6x faster than Debian's; same version and
+# ABI, compiled against Debian's 2.2.2 headers). `make MUJOCO_LIB=debian` links Debian's instead.
+MUJOCO_LIB ?= wheel
+MJ_WHEEL_LIB := $(BUILD)/mujoco/libmujoco.so.2.2.2
+ifeq ($(MUJOCO_LIB),wheel)
+  MJ_DEP := $(MJ_WHEEL_LIB)
+  MJ_LINK := -L$(BUILD)/mujoco -l:libmujoco.so.2.2.2 -Wl,-rpath,'$$ORIGIN/mujoco'
+else
+  MJ_DEP :=
+  MJ_LINK := -lmujoco
+endif
 # netns wrapper: private loopback with a multicast route, so udpm traffic never leaves the host
 NETNS := unshare --net sh -c 'ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec "$$@"' sh
 
@@ -33,6 +44,7 @@ $(BUILD)/.apt:
 $(VENV)/.ready: requirements.txt $(BUILD)/.apt
 	test -x $(PY) || $(PY_BOOT) -m venv $(VENV)
 	$(PY) -m pip install -q --disable-pip-version-check -r requirements.txt
+	$(PY) -m pip install -q --disable-pip-version-check --no-deps openpi-client==0.1.2
 	@touch $@
 
 # generated LCM code (C++ headers + python package `resteer`), and a .pth so tools import it
@@ -47,10 +59,17 @@ $(BUILD)/.pyready: $(BUILD)/.lcmgen
 	  $$($(PY) -c 'import sysconfig;print(sysconfig.get_paths()["purelib"])')/resteer_lcm.pth
 	@touch $@
 
-$(SIM): sim/resteer_sim.cc $(wildcard sim/*.h) $(BUILD)/.lcmgen $(BUILD)/.apt
+$(MJ_WHEEL_LIB): $(VENV)/.ready
+	rm -rf $(BUILD)/mujoco-wheel && mkdir -p $(BUILD)/mujoco-wheel $(BUILD)/mujoco
+	$(PY) -m pip download -q --disable-pip-version-check --no-deps --python-version 3.10 \
+	  --platform manylinux2014_x86_64 --only-binary=:all: mujoco==2.2.2 -d $(BUILD)/mujoco-wheel
+	cd $(BUILD)/mujoco-wheel && $(abspath $(PY)) -c "import zipfile,glob; zipfile.ZipFile(glob.glob('*.whl')[0]).extract('mujoco/libmujoco.so.2.2.2', '.')"
+	mv $(BUILD)/mujoco-wheel/mujoco/libmujoco.so.2.2.2 $@ && rm -rf $(BUILD)/mujoco-wheel
+
+$(SIM): sim/resteer_sim.cc $(wildcard sim/*.h) $(BUILD)/.lcmgen $(BUILD)/.apt $(MJ_DEP)
 	$(CXX) -std=c++17 $(CXXFLAGS) -I$(LCMGEN)/cpp -I$(LCM_PREFIX)/include -I/usr/include/eigen3 \
 	  $$(pkg-config --cflags opencv4) sim/resteer_sim.cc -o $@ \
-	  -L$(LCM_PREFIX)/lib -Wl,-rpath,$(abspath $(LCM_PREFIX)/lib) -llcm -lmujoco \
+	  -L$(LCM_PREFIX)/lib -Wl,-rpath,$(abspath $(LCM_PREFIX)/lib) -llcm $(MJ_LINK) \
 	  -lopencv_imgcodecs -lopencv_core -lEGL -lpthread
 
 test: all

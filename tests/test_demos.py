@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zstandard
-from conftest import ROOT, bus_url, sim_daemon
+from conftest import bus_url, sim_daemon
 
 import collect_demos
 import dataset
@@ -17,6 +17,8 @@ from cli import UserError
 from simbus import Bus, channel_type
 
 TASKS2 = "put_bowl_on_plate,turn_on_stove"
+# the real binaries (the .venv/bin scripts are wrappers that do not pass signals on)
+LCM_BIN = Path(__import__("lcm").__file__).resolve().parent.parent / "bin"
 
 
 def collect(out, url, **kw):
@@ -33,7 +35,7 @@ def convert(inputs, out):
 def test_collect_resume_replay_and_logger(tmp_path):
     url = bus_url()
     with sim_daemon(url, "--envs", 2):
-        logger = subprocess.Popen([str(ROOT / ".venv/bin/lcm-logger"), "-l", url, "-f",
+        logger = subprocess.Popen([str(LCM_BIN / "lcm-logger"), "-l", url, "-f",
                                    str(tmp_path / "live.lcmlog")], stdout=subprocess.DEVNULL)
         time.sleep(0.3)
         logs = collect(tmp_path / "a", url)
@@ -68,7 +70,7 @@ def test_collect_resume_replay_and_logger(tmp_path):
         except Exception as e:  # noqa: BLE001 - the test counts every failure
             bad.append((ch, e))
     bus.lc.subscribe(".*", on_any).set_queue_capacity(100000)
-    player = subprocess.Popen([str(ROOT / ".venv/bin/lcm-logplayer"), "-s", "20", "-l", url2, str(plain)])
+    player = subprocess.Popen([str(LCM_BIN / "lcm-logplayer"), "-s", "20", "-l", url2, str(plain)])
     t_end = time.time() + 30
     while len(got) + len(bad) < n_events and time.time() < t_end:
         bus.handle(0.05)
