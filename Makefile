@@ -55,7 +55,7 @@ $(BUILD)/.lcmgen: $(VENV)/.ready $(wildcard lcmtypes/*.lcm)
 	@touch $@
 
 $(BUILD)/.pyready: $(BUILD)/.lcmgen
-	printf '%s\n%s\n' "$(CURDIR)/$(LCMGEN)/python" "$(CURDIR)/tools" > \
+	printf '%s\n%s\n%s\n' "$(CURDIR)/$(LCMGEN)/python" "$(CURDIR)/tools" "$(CURDIR)" > \
 	  $$($(PY) -c 'import sysconfig;print(sysconfig.get_paths()["purelib"])')/resteer_lcm.pth
 	@touch $@
 

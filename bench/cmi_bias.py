@@ -90,7 +90,8 @@ class Args:
 
 def table(args: Args) -> str:
     lines = [f"N = {args.samples} per instruction, L = {L}, d = {D}, {args.seeds} seeds (mean ± sd, min..max)", "",
-             "| case | truth (MC) | analytic | loo_shared | paper |", "|---|---|---|---|---|"]
+             "| case | truth (MC) | analytic | " + " | ".join(ce.ESTIMATORS) + " |",
+             "|---|---|---|" + "---|" * len(ce.ESTIMATORS)]
     for name, (means, stds, exact) in CASES.items():
         t = truth(means, stds)
         v = {e: np.array([ce.estimate(draw(means, stds, args.samples, s), e)["cmi"]
@@ -98,7 +99,7 @@ def table(args: Args) -> str:
              for e in ce.ESTIMATORS}
         f = lambda x: f"{x.mean():.3f} ± {x.std():.3f} ({x.min():.2f}..{x.max():.2f})"  # noqa: E731
         lines.append(f"| {name} | {t:.3f} | {'-' if exact is None else f'{exact:.3f}'} | "
-                     f"{f(v['loo_shared'])} | {f(v['paper'])} |")
+                     + " | ".join(f(v[e]) for e in ce.ESTIMATORS) + " |")
     return "\n".join(lines)
 
 

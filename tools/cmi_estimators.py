@@ -14,6 +14,9 @@ cmi, cmi_normalized, ...}; entropies in nats. docs/cmi.md has the formulas and t
   density); leave-one-out densities with a second-order bias correction; the mixture form
   I = mean_{l,i} [log p(a_li|l) - log p(a_li)], p(a) = (1/L) sum_l p(a|l); clipped to
   [0, log L]; normalised by log L (its maximum); `cmi_over_H_pooled` kept for parity.
+  The kernels of instruction l's samples are h * (spread_l / mean spread) wide (the same kernels
+  in every term); `loo_fixed` is the same with literally one width (biased low when
+  instructions change the spread, not the mean).
 - `paper`: the reference formula of DESIGN.md in float32 (biased; offered for parity).
 """
 from __future__ import annotations
@@ -23,7 +26,7 @@ import sys
 
 import numpy as np
 
-ESTIMATORS = ("loo_shared", "paper")
+ESTIMATORS = ("loo_shared", "loo_fixed", "paper")
 FEATURES = ("endpoint", "endpoint_grip", "first_action", "flat")
 H_GRID = np.exp(np.linspace(np.log(0.02), np.log(2.0), 41))  # LOO-CV bandwidths, pooled-std units
 CONST_STD = 1e-9       # a feature dimension with pooled std below this is constant: dropped
@@ -78,18 +81,23 @@ def scales(x: np.ndarray) -> np.ndarray:
     return np.where(pooled > CONST_STD, np.maximum(within, 1e-3 * pooled), 0.0)
 
 
-def cv_bandwidth(d2: np.ndarray, n_l: int, n: int, dim: int, grid: np.ndarray = H_GRID) -> float:
+def cv_bandwidth(d2: np.ndarray, n_l: int, n: int, dim: int, rel: np.ndarray,
+                 grid: np.ndarray = H_GRID) -> float:
     """The h of `grid` maximising the mean leave-one-out log likelihood of the per-instruction
-    sets (the N-sample densities, where KDE variance matters most). d2: (L*N, L*N)."""
+    sets (the N-sample densities, where KDE variance matters most); set l's kernels have width
+    h * rel[l]. d2: (L*N, L*N) squared distances."""
     blocks = np.stack([d2[l * n:(l + 1) * n, l * n:(l + 1) * n] for l in range(n_l)])
     off = ~np.eye(n, dtype=bool)
-    dd = blocks[:, off].reshape(n_l, n, n - 1)
-    lls = [np.mean(_lse(-dd / (2 * h * h), 2)) - dim * math.log(h) for h in grid]
+    dd = blocks[:, off].reshape(n_l, n, n - 1) / (rel[:, None, None] ** 2)
+    lls = [np.mean(_lse(-dd / (2 * h * h), 2) - dim * np.log(h * rel)[:, None]) for h in grid]
     return float(grid[int(np.argmax(lls))])
 
 
-def loo_shared(samples, bandwidth: float | None = None) -> dict:
-    """Consistent KDE estimate of I(A;L|s) from (L, N, d) samples (see docs/cmi.md)."""
+def loo_shared(samples, bandwidth: float | None = None, adapt: float = 1.0) -> dict:
+    """Consistent KDE estimate of I(A;L|s) from (L, N, d) samples (see docs/cmi.md).
+
+    bandwidth: the shared h in scaled units (None = cross-validated); adapt: the kernels of
+    instruction l's samples have width h * (spread_l / mean spread)^adapt (0 = one width)."""
     x = _check(samples).astype(np.float64)
     n_l, n, _ = x.shape
     s = scales(x)
@@ -105,8 +113,12 @@ def loo_shared(samples, bandwidth: float | None = None) -> dict:
     dim, m = z.shape[1], n_l * n
     sq = np.sum(z * z, axis=1)
     d2 = np.maximum(sq[:, None] + sq[None, :] - 2 * z @ z.T, 0.0)
-    h = float(bandwidth) if bandwidth else cv_bandwidth(d2, n_l, n, dim)
-    logk = -d2 / (2 * h * h) - dim * math.log(h) - 0.5 * dim * math.log(2 * math.pi)
+    # spread of each instruction's set (geometric mean of its per-dim stds, scaled units)
+    spread = np.exp(np.log(np.maximum(z.reshape(n_l, n, dim).std(axis=1, ddof=1), 1e-3)).mean(axis=1))
+    rel = (spread / np.exp(np.log(spread).mean())) ** adapt
+    h = float(bandwidth) if bandwidth else cv_bandwidth(d2, n_l, n, dim, rel)
+    hk = np.repeat(h * rel, n)[None, :]                            # width of each kernel (column)
+    logk = -d2 / (2 * hk * hk) - dim * np.log(hk) - 0.5 * dim * math.log(2 * math.pi)
     np.fill_diagonal(logk, -np.inf)      # leave one out
     blocks = logk.reshape(m, n_l, n)     # [sample, instruction l', its samples]
     own = np.repeat(np.arange(n_l), n)
@@ -131,7 +143,8 @@ def loo_shared(samples, bandwidth: float | None = None) -> dict:
     return {"H_pooled": h_pooled, "H_cond": h_cond, "H_cond_per_instruction": h_cond_l.tolist(),
             "cmi_per_instruction": per_l.tolist(), "cmi": cmi, "cmi_normalized": cmi / log_l,
             "cmi_over_H_pooled": cmi / h_pooled if h_pooled > 0 else None,
-            "bandwidth": h, "dims_used": int(dim), "estimator": "loo_shared"}
+            "bandwidth": h, "kernel_width_per_instruction": (h * rel).tolist(),
+            "dims_used": int(dim), "estimator": "loo_shared"}
 
 
 # ---------------------------------------------------------------------------- paper
@@ -164,6 +177,8 @@ def paper(samples) -> dict:
 def estimate(samples, estimator: str = "loo_shared") -> dict:
     if estimator == "loo_shared":
         return loo_shared(samples)
+    if estimator == "loo_fixed":
+        return dict(loo_shared(samples, adapt=0.0), estimator="loo_fixed")
     if estimator == "paper":
         return paper(samples)
     raise ValueError(f"unknown estimator {estimator!r} (one of {', '.join(ESTIMATORS)})")
