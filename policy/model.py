@@ -211,11 +211,12 @@ class FlowPolicy(nn.Module):
 
     @torch.inference_mode()
     def sample(self, obs_features, instruction_ids, n: int = 1, seed: int = 0,
-               generator: torch.Generator | None = None) -> np.ndarray:
+               generator: torch.Generator | None = None, noise: torch.Tensor | None = None) -> np.ndarray:
         """(B, n, horizon, action_dim) float32 chunks in [-1, 1].
 
         obs_features: (B, D) from features(); instruction_ids: (B, L) word ids from tokenize()
-        (or a list of B instruction strings). Deterministic for a given seed (or generator)."""
+        (or a list of B instruction strings). Deterministic for a given seed (or generator);
+        `noise` (B, n, horizon*dim) replaces the drawn initial noise."""
         if isinstance(instruction_ids, (list, tuple)) and instruction_ids and \
                 isinstance(instruction_ids[0], str):
             instruction_ids = self.tokenize(list(instruction_ids))
@@ -228,7 +229,13 @@ class FlowPolicy(nn.Module):
             raise ValueError("instruction ids outside the vocabulary")
         g = generator or torch.Generator().manual_seed(int(seed))
         cfg = self.cfg
-        x = torch.randn(b, n, cfg.horizon * cfg.action_dim, generator=g)
+        shape = (b, n, cfg.horizon * cfg.action_dim)
+        if noise is not None:  # caller-drawn noise: e.g. one seed per row, independent of batching
+            if tuple(noise.shape) != shape:
+                raise ValueError(f"noise of shape {tuple(noise.shape)}, expected {shape}")
+            x = noise.to(torch.float32).clone()
+        else:
+            x = torch.randn(*shape, generator=g)
         ctx = self.context(obs_n, tok)
         k = cfg.flow_steps
         dt = 1.0 / k
