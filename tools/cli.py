@@ -41,7 +41,8 @@ def run(main, cls, doc: str) -> None:
     """Parse, call main(args), exit with its code; user errors and ^C as one line."""
     args = parse(cls, doc)
     try:
-        sys.exit(main(args) or 0)
+        rc = main(args)  # an int is the exit code; anything else (e.g. a result dict) means 0
+        sys.exit(rc if isinstance(rc, int) else 0)
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(1)

@@ -36,6 +36,7 @@ FORMAT_VERSION = 1
 class Args:
     out: str = "results/eval"    # output directory (rollouts.jsonl, summary.json, figures)
     quick: bool = False          # small grid: k in {0, 20, 40, 60, 80}, 1 repeat
+    single_task: int = 0         # instead of the grid: this many plain rollouts (k = 0) per target task
     steps: str = "0:100:5"       # switch steps k as start:stop:stride
     repeats: int = 10            # rollouts per (source, target, k)
     sources: str = "all"         # comma list of source task indices, or "all"
@@ -52,12 +53,14 @@ class Args:
 
 
 def grid(args: Args, n_tasks: int) -> list[tuple]:
+    pick = lambda s: list(range(n_tasks)) if s == "all" else [int(x) for x in s.split(",")]  # noqa: E731
+    if args.single_task:
+        return [(j, j, 0, r) for j in pick(args.targets) for r in range(args.single_task)], [0]
     if args.quick:
         ks, reps = [0, 20, 40, 60, 80], 1
     else:
         a, b, c = (int(x) for x in args.steps.split(":"))
         ks, reps = list(range(a, b, c)), args.repeats
-    pick = lambda s: list(range(n_tasks)) if s == "all" else [int(x) for x in s.split(",")]  # noqa: E731
     return [(i, j, k, r) for i in pick(args.sources) for j in pick(args.targets) for k in ks
             for r in range(reps)], ks
 
@@ -209,7 +212,8 @@ def main(args: Args) -> int:
     cfg_path = out / "config.json"
     if cfg_path.exists():
         old = json.loads(cfg_path.read_text())
-        same = ("quick", "steps", "repeats", "sources", "targets", "step_limit", "warmup_steps", "seed")
+        same = ("quick", "single_task", "steps", "repeats", "sources", "targets", "step_limit", "warmup_steps",
+                "seed")
         if any(old.get(k) != config[k] for k in same):
             raise UserError(f"{out} holds an evaluation with other settings; use another --out")
     else:

@@ -1,0 +1,533 @@
+"""SteerGen: stage-aware bridges from states of task A to matched states of task B, run in the sim.
+
+    .venv/bin/python tools/steergen.py --demos data/demos.rsd.zst --out data/steergen          # step-matched
+    .venv/bin/python tools/steergen.py --demos data/demos.rsd.zst --mode stage_matched --follow-target \
+        --select cmi --tuples results/cmi/low_cmi.json --out data/steergen_stage
+    .venv/bin/python tools/dataset.py data/steergen/steergen.rsd.zst
+
+Plans bridges from demo states of A to demo states of B (docs/steergen.md), restores A's physics
+state in the sim with B's instruction (SET_STATE), tracks the straight-line / SLERP waypoints
+closed-loop from the measured end-effector pose, keeps bridges that end within --keep-err (7-D pose
+error) and, with --follow-target, that B's scripted expert then completes. Kept bridges are logged
+(<out>/logs/*.lcmlog.zst, the sim's messages); the selected ones (--select all | cmi | random) become
+<out>/steergen.rsd.zst (source "steergen"). <out>/manifest.json records the config and every
+bridge; re-running the same command skips finished bridges. stdout: a per-pair table, the dataset.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+import zlib
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+import dataset
+import lcmlog
+import log_to_dataset
+from cli import UserError
+from expert import Expert
+from simbus import ACTION, EVENT, OBS, SIM_CMD, SIM_INFO, Bus, SimClient, now_us
+from waypoints import mat2axisangle, quat2mat
+
+from resteer import action_chunk_t, event_t, observation_t, physics_state_t, sim_command_t
+
+ROOT = Path(__file__).resolve().parents[1]
+FORMAT_VERSION = 1
+# the object each task carries (per task, from the scripts in tools/waypoints.py); 0, 2, 9 carry none
+OBJECT_OF_TASK = {1: "bowl", 3: "bowl", 4: "bowl", 5: "bowl", 6: "cream_cheese", 7: "wine_bottle", 8: "wine_bottle"}
+RUNTIME = ("pairs", "select", "tuples", "max_tuples", "window", "random_keep", "seed", "limit", "envs", "threads",
+           "lcm_url", "sim_id", "timeout_s", "save_every_s")  # may change between resumed runs
+
+
+@dataclass
+class Args:
+    demos: str = "data/demos.rsd.zst"  # demo dataset (tools/log_to_dataset.py)
+    out: str = "data/steergen"         # output dir: manifest.json, logs/, steergen.rsd.zst
+    mode: str = "step_matched"         # step_matched or stage_matched
+    pairs: str = "all"                 # "all" or a comma list of A-B task ids, e.g. "3-4,4-3"
+    steps: str = "0:50"                # step_matched: steps, start:stop[:stride] or a comma list
+    demo_pairs: int = 1                # step_matched: demo j of A -> demo j of B for j < this
+    max_candidates: int = 50           # stage_matched: candidate target frames per (source, B)
+    grasp_opening_m: float = 0.003     # a closed run is a grasp if the pads stay this far apart
+    follow_target: bool = False        # after a kept bridge run B's expert; keep only if B succeeds
+    follow_steps: int = 300            # step limit of that continuation
+    max_pos_m: float = 0.005           # waypoint spacing, position (m)
+    max_quat: float = 0.05             # waypoint spacing, quaternion distance |q1 - q2| (sign-aligned)
+    settle_steps: int = 20             # at most this many extra steps at the last waypoint
+    settle_err: float = 0.005          # stop settling once the 7-D pose error is below this
+    keep_err: float = 0.05             # keep a bridge whose final 7-D pose error is <= this
+    close_steps: int = 6               # stage_matched: steps holding still, gripper closing, before moving
+    max_drift_m: float = 0.08          # stage_matched: carried object's max shift relative to the gripper, m
+    select: str = "all"                # all, cmi (low-CMI tuples) or random (same size as cmi)
+    tuples: str = ""                   # low_cmi.json of tools/cmi.py (cmi; random takes its size)
+    max_tuples: int = 0                # use the N lowest-CMI tuples (0 = all)
+    window: int = 2                    # cmi: source step within this many steps of a tuple's step
+    random_keep: int = 0               # random: subset size (0 = what --select cmi keeps)
+    seed: int = 0                      # seed of the random selection
+    limit: int = 0                     # run at most this many new bridges, then stop (0 = all)
+    envs: int = 8                      # envs of the private daemon
+    threads: int = 2                   # physics threads of the private daemon
+    lcm_url: str = ""                  # use the daemon on this bus ("" = start a private one)
+    sim_id: str = "steergen"           # id of the daemon to use
+    timeout_s: float = 30.0            # give up if the sim says nothing for this long
+    save_every_s: float = 5.0          # manifest flush period while running
+
+
+# ---------------------------------------------------------------- geometry (pure)
+def quat_dist(q1, q2) -> float:
+    """|q1 - q2| with q2's sign chosen nearer q1 (= 2 sin(angle / 4) for unit quaternions)."""
+    q1, q2 = np.asarray(q1, float), np.asarray(q2, float)
+    return float(min(np.linalg.norm(q1 - q2), np.linalg.norm(q1 + q2)))
+
+
+def slerp(q0, q1, t: float) -> np.ndarray:
+    q0, q1 = np.asarray(q0, float) / np.linalg.norm(q0), np.asarray(q1, float) / np.linalg.norm(q1)
+    d = float(q0 @ q1)
+    if d < 0:
+        q1, d = -q1, -d
+    if d > 0.9999995:
+        q = q0 + t * (q1 - q0)
+    else:
+        th = math.acos(d)
+        q = (math.sin((1 - t) * th) * q0 + math.sin(t * th) * q1) / math.sin(th)
+    return q / np.linalg.norm(q)
+
+
+def n_waypoints(p0, q0, p1, q1, max_pos=0.005, max_quat=0.05) -> int:
+    """Waypoints incl. both ends so that neighbours are <= max_pos m and <= max_quat apart."""
+    d = float(np.linalg.norm(np.asarray(p1, float) - np.asarray(p0, float)))
+    ang = 4 * math.asin(min(1.0, quat_dist(q0 / np.linalg.norm(q0), q1 / np.linalg.norm(q1)) / 2))
+    seg = max(1, math.ceil(d / max_pos - 1e-9), math.ceil(ang / (4 * math.asin(max_quat / 2)) - 1e-9))
+    return seg + 1
+
+
+def waypoints(p0, q0, p1, q1, max_pos=0.005, max_quat=0.05) -> np.ndarray:
+    """(n, 7): position on the straight line, orientation by SLERP, evenly in t."""
+    n = n_waypoints(p0, q0, p1, q1, max_pos, max_quat)
+    p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
+    return np.array([np.r_[p0 + t * (p1 - p0), slerp(q0, q1, t)] for t in np.linspace(0, 1, n)])
+
+
+def pose_err(p, q, pose) -> float:
+    """7-D pose error: norm of (position difference m, sign-aligned quaternion difference)."""
+    return math.hypot(float(np.linalg.norm(np.asarray(p) - pose[:3])), quat_dist(q, pose[3:]))
+
+
+def track_action(p, q, pose, grip: float) -> np.ndarray:
+    a = np.zeros(7)
+    a[:3] = np.clip((pose[:3] - np.asarray(p)) / 0.05, -1, 1)
+    a[3:6] = np.clip(mat2axisangle(quat2mat(pose[3:]) @ quat2mat(q).T) / 0.5, -1, 1)
+    a[6] = grip
+    return a
+
+
+# ---------------------------------------------------------------- planning (pure)
+def parse_steps(s: str) -> list[int]:
+    try:
+        if ":" in s:
+            return list(range(*[int(x) for x in s.split(":")]))
+        return [int(x) for x in s.split(",") if x]
+    except (ValueError, TypeError):
+        raise UserError(f"bad --steps {s!r} (start:stop[:stride] or a comma list)") from None
+
+
+def parse_pairs(s: str, n_tasks: int) -> list[tuple[int, int]]:
+    if s == "all":
+        return [(a, b) for a in range(n_tasks) for b in range(n_tasks) if a != b]
+    try:
+        pairs = [tuple(int(x) for x in p.split("-")) for p in s.split(",") if p]
+    except ValueError:
+        raise UserError(f"bad --pairs {s!r} (all, or A-B task ids like 3-4,4-3)") from None
+    for p in pairs:
+        if len(p) != 2 or p[0] == p[1] or not all(0 <= t < n_tasks for t in p):
+            raise UserError(f"bad pair {p} in --pairs (two different task ids < {n_tasks})")
+    return pairs
+
+
+def carry_run(a: dict, e: int, grasp_opening_m: float):
+    """(first, end) frame indices of episode e's first closed-gripper run that holds an object."""
+    f0, n = int(a["episode_frame_start"][e]), int(a["episode_frame_count"][e])
+    closed = a["action"][f0:f0 + n, 6] > 0
+    i = 0
+    while i < n:
+        if not closed[i]:
+            i += 1
+            continue
+        j = i
+        while j < n and closed[j]:
+            j += 1
+        if a["gripper_opening_m"][f0 + min(i + 8, j - 1)] > grasp_opening_m:
+            return f0 + i, f0 + j
+        i = j
+    return None
+
+
+def pose_at(a: dict, f: int) -> np.ndarray:
+    return np.r_[a["eef_pos"][f], a["eef_quat"][f]].astype(np.float64)
+
+
+def ref(a: dict, e: int, f: int) -> dict:
+    return {"episode": e, "episode_id": int(a["episode_id"][e]), "frame": f, "step": int(a["step"][f])}
+
+
+def plan(a: dict, n_tasks: int, args: Args) -> list[dict]:
+    """Every bridge of the configuration, in a fixed order (pairs, then sources, then targets)."""
+    demos = {t: [e for e in range(len(a["episode_id"])) if a["episode_task_id"][e] == t and a["episode_success"][e]]
+             for t in range(n_tasks)}
+    out = []
+
+    def add(A, B, src, tgt, grip, cost=None):
+        s, t = pose_at(a, src["frame"]), pose_at(a, tgt["frame"])
+        out.append({"id": f"{A}-{B}_{src['episode_id']}-{src['step']}_{tgt['episode_id']}-{tgt['step']}",
+                    "pair": [A, B], "source": src, "target": tgt, "gripper": grip, "cost": cost,
+                    "waypoints": {"count": n_waypoints(s[:3], s[3:], t[:3], t[3:], args.max_pos_m, args.max_quat),
+                                  "start": s.tolist(), "end": t.tolist()}})
+    for A, B in parse_pairs(args.pairs, n_tasks):
+        if args.mode == "step_matched":
+            for k in parse_steps(args.steps):
+                for ea, eb in list(zip(demos[A], demos[B]))[:args.demo_pairs]:
+                    fa, fb = (int(a["episode_frame_start"][e]) + k - int(a["episode_step_start"][e]) for e in (ea, eb))
+                    if all(0 <= k - a["episode_step_start"][e] < a["episode_frame_count"][e] for e in (ea, eb)):
+                        add(A, B, ref(a, ea, fa), ref(a, eb, fb), -1.0)
+        elif args.mode == "stage_matched":
+            if A not in OBJECT_OF_TASK or OBJECT_OF_TASK.get(B) != OBJECT_OF_TASK[A]:
+                continue
+            cand = [f for e in demos[B] if (r := carry_run(a, e, args.grasp_opening_m)) for f in range(*r)]
+            if len(cand) > args.max_candidates:
+                cand = [cand[i] for i in np.unique(np.linspace(0, len(cand) - 1, args.max_candidates).round().astype(int))]
+            for ea in demos[A]:
+                r = carry_run(a, ea, args.grasp_opening_m)
+                if r is None or not cand:
+                    continue
+                cost = a["dist_to_go_m"][cand] + np.linalg.norm(a["eef_pos"][cand] - a["eef_pos"][r[0]], axis=1)
+                fb = cand[int(np.argmin(cost))]
+                add(A, B, ref(a, ea, r[0]), ref(a, int(a["episode"][fb]), fb), 1.0, float(cost.min()))
+        else:
+            raise UserError(f"unknown --mode {args.mode!r} (step_matched or stage_matched)")
+    return out
+
+
+def select(bridges: list[dict], results: dict, args: Args) -> tuple[set, dict]:
+    """Ids of the selected kept bridges, and a summary of the selection."""
+    kept = sorted(b["id"] for b in bridges if results.get(b["id"], {}).get("kept"))
+    by_id = {b["id"]: b for b in bridges}
+    info = {"method": args.select, "kept": len(kept)}
+    if args.select == "all":
+        return set(kept), dict(info, selected=len(kept))
+    if args.select not in ("cmi", "random"):
+        raise UserError(f"unknown --select {args.select!r} (all, cmi or random)")
+    cmi_ids = None
+    if args.tuples:
+        try:
+            tup = json.loads(Path(args.tuples).read_text())["tuples"]
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise UserError(f"cannot read low-CMI tuples {args.tuples}: {e}") from None
+        tup = sorted(tup, key=lambda t: t["cmi"])[:args.max_tuples or None]   # stable: ties in file order
+        near = {}
+        for t in tup:
+            near.setdefault((int(t["source"]), int(t["target"])), []).append(int(t["step"]))
+        cmi_ids = {i for i in kept if any(abs(by_id[i]["source"]["step"] - s) <= args.window
+                                          for s in near.get(tuple(by_id[i]["pair"]), []))}
+        info.update(tuples=len(tup), cmi_matches=len(cmi_ids))
+    if args.select == "cmi":
+        if cmi_ids is None:
+            raise UserError("--select cmi needs --tuples low_cmi.json")
+        return cmi_ids, dict(info, selected=len(cmi_ids))
+    m = args.random_keep or (len(cmi_ids) if cmi_ids is not None else -1)
+    if m < 0:
+        raise UserError("--select random needs --random-keep M or --tuples (for the CMI subset's size)")
+    if m > len(kept):
+        print(f"warning: --random-keep {m} > {len(kept)} kept bridges; selecting all", file=sys.stderr)
+    pick = np.random.default_rng(args.seed).permutation(len(kept))[:m]
+    return {kept[i] for i in pick}, dict(info, selected=len(pick))
+
+
+# ---------------------------------------------------------------- execution
+def physics_state(a: dict, f: int) -> physics_state_t:
+    s = physics_state_t()
+    s.utime, s.time_s = 0, float(a["state_time_s"][f])
+    for k in ("qpos", "qvel", "qacc_warmstart", "ctrl", "act"):
+        setattr(s, k, a["state_" + k][f].tolist())
+    s.mocap_pos, s.mocap_quat = a["state_mocap_pos"][f].tolist(), a["state_mocap_quat"][f].tolist()
+    s.nq, s.nv, s.nu, s.na, s.nmocap = len(s.qpos), len(s.qvel), len(s.ctrl), len(s.act), len(s.mocap_pos)
+    return s
+
+
+class Job:
+    """One bridge in one env: answers its observations, decides when it is over."""
+
+    def __init__(self, b: dict, args: Args, instr_b: str, task_b: int):
+        self.b, self.args, self.task_b = b, args, task_b
+        self.episode = zlib.crc32(b["id"].encode()) & 0x7FFFFFFF
+        self.W = waypoints(b["waypoints"]["start"][:3], b["waypoints"]["start"][3:], b["waypoints"]["end"][:3],
+                           b["waypoints"]["end"][3:], args.max_pos_m, args.max_quat)
+        self.W[0] = b["waypoints"]["start"]
+        self.phase = "close" if b["gripper"] > 0 and args.close_steps > 0 else "track"
+        self.i, self.k, self.n_bridge, self.n_follow, self.answered = 1, 0, 0, 0, -1
+        self.obj = OBJECT_OF_TASK.get(b["pair"][0]) if b["gripper"] > 0 else None
+        self.grip0 = None
+        self.result: dict = {}
+        self.expert = Expert()
+        self.events: list = []
+        self.instr_b = instr_b
+
+    def grip_offset(self, o):
+        if self.obj is None or self.obj not in o.object_names:
+            return None
+        return np.array(o.object_pose[list(o.object_names).index(self.obj)][:3]) - np.array(o.eef_pos)
+
+    def answer(self, o):
+        """An action_chunk_t answering o, or None when the episode should be closed."""
+        p, q, a = np.array(o.eef_pos), np.array(o.eef_quat), self.args
+        if self.phase == "close":
+            if self.k < a.close_steps:
+                self.k += 1
+                return self.chunk(o, track_action(p, q, self.W[0], self.b["gripper"]), bridge=True)
+            self.phase = "track"
+        if self.phase == "track":
+            if self.grip0 is None:
+                self.grip0 = self.grip_offset(o)
+            n = len(self.W)
+            while self.i < n - 1 and pose_err(p, q, self.W[self.i]) <= min(a.max_pos_m, a.max_quat):
+                self.i += 1     # already there: skip ahead
+            if self.i < n - 1:
+                self.i += 1     # one waypoint per step
+                return self.chunk(o, track_action(p, q, self.W[self.i - 1], self.b["gripper"]), bridge=True)
+            self.phase, self.k = "settle", 0
+        if self.phase == "settle":
+            err = pose_err(p, q, self.W[-1])
+            if err > a.settle_err and self.k < a.settle_steps:
+                self.k += 1
+                return self.chunk(o, track_action(p, q, self.W[-1], self.b["gripper"]), bridge=True)
+            g = self.grip_offset(o)
+            drift = None if g is None or self.grip0 is None else float(np.linalg.norm(g - self.grip0))
+            held = self.obj is None or (o.gripper_opening_m > a.grasp_opening_m and drift is not None
+                                        and drift <= a.max_drift_m)
+            why = ("pose error" if err > a.keep_err else "object lost" if not held else
+                   "no motion (already at the target)" if self.n_bridge == 0 and not a.follow_target else None)
+            ok = why is None
+            self.result = {"final_error": round(err, 6), "pos_err_m": round(float(np.linalg.norm(p - self.W[-1][:3])), 6),
+                           "quat_dist": round(quat_dist(q, self.W[-1][3:]), 6), "bridge_steps": self.n_bridge,
+                           "end_step": int(o.step), "object_drift_m": None if drift is None else round(drift, 6),
+                           "kept": ok, "reason": why}
+            if not (ok and a.follow_target):
+                return None
+            self.phase = "follow"
+        if self.phase == "follow":
+            if o.task_success[self.task_b] or self.n_follow >= a.follow_steps:
+                self.result.update(target_success=bool(o.task_success[self.task_b]), follow_steps=self.n_follow)
+                if not o.task_success[self.task_b]:
+                    self.result.update(kept=False, reason="target task failed")
+                return None
+            c = self.expert.chunk_for(o)
+            if c is None:
+                self.result.update(kept=False, reason="expert has no answer", target_success=False)
+                return None
+            self.n_follow += 1
+            return c
+        return None
+
+    def chunk(self, o, action, bridge: bool) -> action_chunk_t:
+        self.n_bridge += bridge
+        c = action_chunk_t()
+        c.utime, c.sim_id, c.env_id, c.episode_id, c.obs_step = now_us(), o.sim_id, o.env_id, o.episode_id, o.step
+        c.instruction, c.action_space, c.horizon, c.dim, c.n_execute = o.instruction, action_chunk_t.EEF_DELTA, 1, 7, 1
+        c.actions = [[float(v) for v in action]]
+        return c
+
+
+def run_jobs(args: Args, url: str, todo: list, a: dict, meta: dict, finish) -> None:
+    bus = Bus(url)
+    sim = SimClient(bus, args.sim_id, timeout_s=args.timeout_s)
+    info = sim.wait_info()
+    if list(info.task_instructions) != list(meta["task_instructions"]):
+        raise UserError(f"sim {args.sim_id} runs other tasks than the demos ({list(info.task_instructions)})")
+    info_bytes, running, last = info.encode(), {}, [time.time()]
+    queues = {e: [b for i, b in todo if i % info.n_envs == e] for e in range(info.n_envs)}  # fixed env per bridge
+    budget = [args.limit or len(todo)]
+
+    def start(env: int) -> None:
+        b = queues[env].pop(0)
+        budget[0] -= 1
+        B = b["pair"][1]
+        job = Job(b, args, meta["task_instructions"][B], B)
+        extra = args.close_steps + job.W.shape[0] + args.settle_steps + (args.follow_steps if args.follow_target else 0)
+        c = sim_command_t()
+        c.utime, c.sim_id, c.env_id, c.request_id = now_us(), args.sim_id, env, job.episode
+        c.command, c.episode_id, c.instruction = sim_command_t.SET_STATE, job.episode, job.instr_b
+        c.step, c.state = b["source"]["step"], physics_state(a, b["source"]["frame"])
+        c.step_limit = c.step + extra + 5
+        data = c.encode()
+        job.events += [(now_us(), SIM_INFO, info_bytes), (now_us(), SIM_CMD, data)]
+        running[env] = job
+        bus.lc.publish(SIM_CMD, data)
+
+    def on_obs(ch, data):
+        o = observation_t.decode(data)
+        last[0] = time.time()
+        job = running.get(o.env_id)
+        if o.sim_id != args.sim_id or job is None or o.episode_id != job.episode or o.step <= job.answered:
+            return      # another sim / env / episode, or a re-published observation
+        job.answered = o.step
+        job.events.append((o.utime, ch, data))
+        if o.queued_actions or o.episode_over:
+            return
+        c = job.answer(o)
+        if c is None:
+            cmd = sim_command_t()
+            cmd.utime, cmd.sim_id, cmd.env_id, cmd.request_id = now_us(), args.sim_id, o.env_id, job.episode
+            cmd.command, cmd.episode_id, cmd.state = sim_command_t.CLOSE, job.episode, physics_state_t()
+            data = cmd.encode()
+        else:
+            data, cmd = c.encode(), c
+        job.events.append((now_us(), SIM_CMD if c is None else ACTION, data))
+        bus.lc.publish(SIM_CMD if c is None else ACTION, data)
+
+    def on_event(ch, data):
+        e = event_t.decode(data)
+        job = running.get(e.env_id)
+        if e.sim_id != args.sim_id or job is None or e.episode_id != job.episode:
+            return
+        last[0] = time.time()
+        job.events.append((e.utime, ch, data))
+        if e.type in (event_t.REJECTED_INPUT, event_t.ERROR):
+            print(f"\nwarning: bridge {job.b['id']}: {e.message}", file=sys.stderr)
+        if e.type != event_t.EPISODE_END:
+            return
+        if not job.result:
+            job.result = {"kept": False, "reason": f"episode ended early ({e.message})"}
+        del running[e.env_id]
+        finish(job)
+
+    bus.lc.subscribe(OBS, lambda ch, d: safe(on_obs, ch, d)).set_queue_capacity(10000)
+    bus.lc.subscribe(EVENT, lambda ch, d: safe(on_event, ch, d)).set_queue_capacity(10000)
+    while running or (budget[0] > 0 and any(queues.values())):
+        for env in range(info.n_envs):
+            if env not in running and queues.get(env) and budget[0] > 0:
+                start(env)
+        bus.handle(0.05)
+        if time.time() - last[0] > args.timeout_s:
+            raise UserError(f"sim {args.sim_id} silent for {args.timeout_s:.0f} s; {len(running)} bridges lost; "
+                            "re-run the same command to resume")
+
+
+def safe(fn, ch, data):
+    try:
+        fn(ch, data)
+    except (ValueError, IndexError, KeyError) as e:   # undecodable message: say so, go on
+        print(f"\nwarning: {ch}: cannot decode message ({e})", file=sys.stderr)
+
+
+def load_manifest(path: Path, config: dict) -> dict:
+    if not path.exists():
+        return {"bridges": {}}
+    m = json.loads(path.read_text())
+    old = {k: v for k, v in m.get("config", {}).items() if k not in RUNTIME}
+    new = {k: v for k, v in config.items() if k not in RUNTIME}
+    if m.get("format_version") != FORMAT_VERSION or old != new:
+        diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+        raise UserError(f"{path} was made with other settings ({', '.join(diff) or 'format'}); use another --out")
+    return m
+
+
+def main(args: Args) -> int:
+    try:
+        a, meta = dataset.load(args.demos)
+        digest = hashlib.sha256(Path(args.demos).read_bytes()).hexdigest()
+    except (OSError, ValueError) as e:
+        raise UserError(f"cannot read demos {args.demos}: {e}") from None
+    n_tasks = len(meta["task_instructions"])
+    config = dict(asdict(args), demos_sha256=digest)
+    out = Path(args.out)
+    manifest = load_manifest(out / "manifest.json", config)
+    bridges = plan(a, n_tasks, args)
+    if not bridges:
+        raise UserError(f"no bridges to plan for --mode {args.mode} --pairs {args.pairs} from {args.demos}")
+    done = manifest["bridges"]
+    todo = [(i, b) for i, b in enumerate(bridges) if b["id"] not in done]
+    t0, n_new, dirty, flushed = time.time(), [0], [False], [time.time()]
+
+    def save(complete: bool) -> None:
+        ids = {b["id"] for b in bridges}
+        results = {i: r for i, r in done.items() if i in ids}
+        chosen, summary = select(bridges, results, args)
+        for i, r in done.items():
+            r["selected"] = i in chosen
+        body = {"format": "resteer-steergen", "format_version": FORMAT_VERSION, "config": config,
+                "complete": complete, "planned": len(bridges), "finished": len(results), "selection": summary,
+                "bridges": {i: done[i] for i in sorted(done)}}
+        lcmlog.write_atomic(str(out / "manifest.json"), json.dumps(body, indent=1, sort_keys=True).encode() + b"\n")
+        manifest.update(body)
+
+    def finish(job: Job) -> None:
+        b, r = job.b, job.result
+        rec = {k: b[k] for k in ("pair", "source", "target", "gripper", "cost", "waypoints")}
+        rec.update(episode_id=job.episode, **{k: r.get(k) for k in (
+            "kept", "reason", "final_error", "pos_err_m", "quat_dist", "object_drift_m", "bridge_steps", "end_step",
+            "target_success", "follow_steps")}, log=None)
+        if r.get("kept"):
+            rec["log"] = f"logs/{b['id']}.lcmlog.zst"
+            lcmlog.write(str(out / rec["log"]), job.events)
+        done[b["id"]] = rec
+        n_new[0] += 1
+        dirty[0] = True
+        if time.time() - flushed[0] > args.save_every_s:
+            save(False)
+            flushed[0], dirty[0] = time.time(), False
+        rate = n_new[0] / max(time.time() - t0, 1e-9)
+        print(f"\rsteergen: {len(bridges) - len(todo) + n_new[0]}/{len(bridges)} bridges, {rate:.1f}/s",
+              end="", file=sys.stderr)
+
+    print(f"steergen: {len(bridges)} bridges planned, {len(todo)} to run", file=sys.stderr)
+    if todo:
+        url, proc = args.lcm_url, None
+        if not url:
+            url = f"udpm://239.255.76.67:{7900 + os.getpid() % 800}?ttl=0"
+            proc = subprocess.Popen([str(ROOT / "build" / "resteer-sim"), "--lcm-url", url, "--sim-id", args.sim_id,
+                                     "--envs", str(args.envs), "--threads", str(args.threads)])
+        try:
+            run_jobs(args, url, todo, a, meta, finish)
+        finally:
+            if proc:
+                proc.terminate()
+                proc.wait()
+            print(file=sys.stderr)
+            out.mkdir(parents=True, exist_ok=True)
+            save(False)
+    complete = all(b["id"] in done for b in bridges)
+    save(complete)
+    report(bridges, done)
+    logs = sorted(str(out / done[b["id"]]["log"]) for b in bridges if done.get(b["id"], {}).get("selected"))
+    if not logs:
+        print("warning: no selected bridges; no dataset written", file=sys.stderr)
+    elif complete:
+        log_to_dataset.main(log_to_dataset.Args(inputs=logs, out=str(out / "steergen.rsd.zst"), source="steergen"))
+    else:
+        print("steergen: incomplete (--limit); re-run to finish and write the dataset", file=sys.stderr)
+    return 0
+
+
+def report(bridges: list[dict], done: dict) -> None:
+    rows: dict = {}
+    for b in bridges:
+        r = rows.setdefault(tuple(b["pair"]), [0, 0, 0, 0])
+        d = done.get(b["id"])
+        r[0] += 1
+        r[1] += d is not None
+        r[2] += bool(d and d["kept"])
+        r[3] += bool(d and d.get("selected"))
+    print("| A | B | planned | run | kept | kept fraction | selected |\n|---|---|---|---|---|---|---|")
+    for (A, B), (n, ran, kept, sel) in sorted(rows.items()):
+        print(f"| {A} | {B} | {n} | {ran} | {kept} | {kept / ran if ran else 0:.2f} | {sel} |")
+
+
+if __name__ == "__main__":
+    from cli import run
+    run(main, Args, __doc__)
