@@ -16,6 +16,7 @@ once), malformed replies raise BadReply (a ValueError: reported per env and epis
 """
 from __future__ import annotations
 
+import inspect
 import io
 import json
 import math
@@ -211,14 +212,20 @@ class Connection:
         self.timeout_s, self.name = timeout_s, name
         self.ws, self.metadata, self.next_try, self.delay, self.last = None, None, 0.0, self.BACKOFF_S[0], ""
 
+    def check(self) -> None:
+        """Raise Unavailable while backing off (cheap: call before building a request)."""
+        if self.ws is None and time.monotonic() < self.next_try:
+            raise Unavailable("unreachable", f"openpi server {self.uri} unreachable ({self.last}); retrying")
+
     def _connect(self) -> None:
         import websockets.sync.client
         from openpi_client import msgpack_numpy
-        if time.monotonic() < self.next_try:
-            raise Unavailable("unreachable", f"openpi server {self.uri} unreachable ({self.last}); retrying")
+        self.check()
         try:
-            ws = websockets.sync.client.connect(self.uri, compression=None, max_size=None, proxy=None,
-                                                open_timeout=min(self.timeout_s, 10.0))
+            known = inspect.signature(websockets.sync.client.connect).parameters
+            extra = {k: v for k, v in (("proxy", None), ("legacy", True)) if k in known}  # direct; websockets>=17
+            ws = websockets.sync.client.connect(self.uri, compression=None, max_size=None,
+                                                open_timeout=min(self.timeout_s, 10.0), **extra)
             try:
                 self.metadata = msgpack_numpy.unpackb(ws.recv(timeout=self.timeout_s))
             except BaseException:
@@ -296,10 +303,12 @@ class OpenpiBackend:
 
     def chunks(self, obs: list, seeds: list[int]) -> np.ndarray:
         """(B, horizon, dim), one request per observation; seeds are unused (no noise input)."""
+        self.conn.check()
         return np.stack([self.infer(self.request(o)) for o in obs])
 
     def samples(self, o, instructions: list[str], n: int, seed: int) -> np.ndarray:
         """(L, n, horizon, dim): n sequential requests per instruction (slow: L * n round trips)."""
+        self.conn.check()
         base = self.request(o)
         prompt_keys = [k for k, s in self.map["inputs"].items() if "text" in s]
         out = []

@@ -12,6 +12,10 @@ layout seed, step, instruction), so rollouts do not depend on batching or timing
 It also answers action_sample_request_t (N chunks per instruction at one state).
 Bad input (NaN observations, unknown instructions, malformed requests) gets one
 stderr line and an ERROR event, and the process keeps serving everyone else.
+A backend that needs cameras (openpi, docs/openpi.md) gets the frames of the
+observation's own episode and step (RESTEER_IMAGE_<CAMERA>): an observation waits
+up to --camera-timeout-s for them. An unreachable or dropped openpi server keeps
+the observations pending (one error line per outage) and is retried with backoff.
 """
 from __future__ import annotations
 
@@ -23,10 +27,11 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from cli import UserError
-from simbus import ACTION, EVENT, OBS, SAMPLE_REPLY, SAMPLE_REQUEST, Bus, now_us
+from openpi_backend import Unavailable
+from simbus import ACTION, EVENT, IMAGE_PREFIX, OBS, SAMPLE_REPLY, SAMPLE_REQUEST, Bus, now_us
 
 from resteer import (action_chunk_t, action_sample_reply_t, action_sample_request_t, event_t,
-                     observation_t)
+                     image_t, observation_t)
 
 
 @dataclass
@@ -36,6 +41,8 @@ class Args:
     host: str = "localhost"        # openpi policy server host
     port: int = 8000               # openpi policy server port
     openpi_map: str = ""           # JSON file mapping openpi keys to our fields ("" = LIBERO map)
+    openpi_timeout_s: float = 30.0  # openpi: wait this long for a reply before reconnecting
+    camera_timeout_s: float = 1.0  # wait this long for an observation's camera frames
     lcm_url: str = ""              # LCM provider ("" = LCM default)
     sim_id: str = ""               # serve only this sim ("" = every sim on the bus)
     n_execute: int = 5             # actions of each chunk the sim executes before asking again
@@ -84,8 +91,11 @@ class LocalBackend:
 class Server:
     def __init__(self, args: Args, bus: Bus, backend):
         self.args, self.bus, self.backend = args, bus, backend
-        self.pending: dict = {}       # (sim, env) -> latest observation needing a chunk
+        self.pending: dict = {}       # (sim, env) -> (latest observation needing a chunk, arrival time)
+        self.requests: list = []      # (sample request, arrival time), answered once its frames are here
         self.reported: set = set()    # (sim, env, episode, what): errors said once per episode
+        self.down = None              # kind of the backend outage already reported (None: serving)
+        self.images = backend.images if getattr(backend, "cameras", ()) else None
         self.n_chunks = self.n_samples = self.n_errors = 0
 
     def error(self, o, what: str, msg: str) -> None:
@@ -104,42 +114,92 @@ class Server:
         e.request_id, e.end_reason, e.instruction, e.success, e.success_step, e.n_tasks = -1, 0, "", False, -1, 0
         self.bus.publish(EVENT, e)
 
+    def outage(self, e: Unavailable) -> None:
+        """Report a backend outage once per kind (until the backend serves again)."""
+        if e.kind != self.down:
+            self.down = e.kind
+            self.error(None, "server", str(e))
+
     def on_obs(self, ch, o) -> None:
-        if (self.args.sim_id and o.sim_id != self.args.sim_id) or o.queued_actions or o.episode_over:
+        if self.args.sim_id and o.sim_id != self.args.sim_id:
             return
-        self.pending[(o.sim_id, o.env_id)] = o
+        if o.queued_actions or o.episode_over:   # the env moved on: nothing to answer
+            self.pending.pop((o.sim_id, o.env_id), None)
+            return
+        self.pending[(o.sim_id, o.env_id)] = (o, time.monotonic())
+
+    def on_image(self, ch, img) -> None:
+        if not self.args.sim_id or img.sim_id == self.args.sim_id:
+            self.images.add(ch, img)
+
+    def frames_ready(self, o, t0: float, now: float):
+        """True: o's camera frames are here (or not needed); False: wait; None: timed out, none usable."""
+        if self.images is None or self.images.get(o):
+            return True
+        if now - t0 < self.args.camera_timeout_s:
+            return False
+        stale = self.images.get(o, stale_ok=True) is not None
+        self.error(o, "camera", f"env {o.sim_id}/{o.env_id} episode {o.episode_id} step {o.step}: no "
+                   f"{'+'.join(self.images.cameras)} frame of that step within {self.args.camera_timeout_s} s; "
+                   + ("using the newest earlier frames" if stale else "skipped (check the sim's --cameras)"))
+        return True if stale else None
+
+    def infer(self, obs: list) -> list:
+        """(observation, chunk) for those served; bad rows are reported, an outage keeps the rest pending."""
+        seeds = [row_seed(self.args.seed, o) for o in obs]
+        if getattr(self.backend, "batched", True):
+            try:
+                return list(zip(obs, self.backend.chunks(obs, seeds)))
+            except ValueError:  # find the bad rows, serve the rest
+                pass
+        good = []
+        for i, o in enumerate(obs):
+            try:
+                good.append((o, self.backend.chunks([o], [seeds[i]])[0]))
+                self.down = None
+            except ValueError as e:
+                self.error(o, getattr(e, "what", "obs"), f"env {o.sim_id}/{o.env_id} step {o.step}: {e}")
+            except Unavailable as e:
+                self.outage(e)
+                for p in obs[i:]:
+                    self.pending.setdefault((p.sim_id, p.env_id), (p, time.monotonic()))
+                break
+        return good
 
     def flush(self) -> None:
-        """Infer one batch for every env waiting for a chunk."""
-        if not self.pending:
-            return
-        obs = list(self.pending.values())
-        self.pending.clear()
-        try:
-            out = self.backend.chunks(obs, [row_seed(self.args.seed, o) for o in obs])
-            good = list(zip(obs, out))
-        except ValueError:  # find the bad rows, serve the rest
-            good = []
-            for o in obs:
-                try:
-                    good.append((o, self.backend.chunks([o], [row_seed(self.args.seed, o)])[0]))
-                except ValueError as e:
-                    self.error(o, "obs", f"env {o.sim_id}/{o.env_id} step {o.step}: {e}")
-        for o, chunk in good:
+        """Infer for every env waiting for a chunk (one batch if the backend batches); answer requests."""
+        now = time.monotonic()
+        obs = []
+        for key, (o, t0) in list(self.pending.items()):
+            ready = self.frames_ready(o, t0, now)
+            if ready is not False:
+                del self.pending[key]
+                if ready:
+                    obs.append(o)
+        for o, chunk in self.infer(obs) if obs else []:
             c = action_chunk_t()
             c.utime = now_us()
             c.sim_id, c.env_id, c.episode_id, c.obs_step = o.sim_id, o.env_id, o.episode_id, o.step
-            c.instruction, c.action_space = o.instruction, action_chunk_t.EEF_DELTA
+            c.instruction = o.instruction
+            c.action_space = getattr(self.backend, "action_space", action_chunk_t.EEF_DELTA)
             c.horizon, c.dim = chunk.shape
             c.actions = chunk.tolist()
             c.n_execute = min(self.args.n_execute, c.horizon)
             self.bus.publish(ACTION, c)
             self.n_chunks += 1
+        for item in list(self.requests):
+            if self.frames_ready(item[0].observation, item[1], now) is not False:
+                self.requests.remove(item)
+                self.answer(item[0])
 
     def on_sample_request(self, ch, r) -> None:
+        self.requests.append((r, time.monotonic()))
+
+    def answer(self, r) -> None:
         rep = action_sample_reply_t()
         rep.utime, rep.responder, rep.request_id = now_us(), self.args.policy_id, r.request_id
-        rep.action_space, rep.error = action_chunk_t.EEF_DELTA, ""
+        rep.action_space = getattr(self.backend, "action_space", action_chunk_t.EEF_DELTA)
+        rep.error = ""
         rep.n_instructions, rep.instructions, rep.n_samples = r.n_instructions, list(r.instructions), r.n_samples
         rep.horizon, rep.dim, rep.n_values, rep.actions = 0, 0, 0, []
         try:
@@ -150,9 +210,13 @@ class Server:
             rep.actions = a.astype(np.float32).ravel().tolist()
             rep.n_values = len(rep.actions)
             self.n_samples += 1
+            self.down = None
         except ValueError as e:
             rep.error = str(e)
             self.error(None, "sample", f"sample request {r.request_id} from {r.requester}: {e}")
+        except Unavailable as e:
+            rep.error = str(e)
+            self.outage(e)
         self.bus.publish(SAMPLE_REPLY, rep)
 
 
@@ -168,6 +232,8 @@ def main(args: Args) -> int:
     srv = Server(args, bus, backend)
     bus.subscribe(OBS, observation_t, srv.on_obs)
     bus.subscribe(SAMPLE_REQUEST, action_sample_request_t, srv.on_sample_request, queue_capacity=100)
+    for cam in getattr(backend, "cameras", ()):
+        bus.subscribe(IMAGE_PREFIX + cam.upper(), image_t, srv.on_image, queue_capacity=1000)
     print(f"{args.policy_id}: serving {args.backend} policy ({asdict(args)})", file=sys.stderr)
     t_end = time.time() + args.run_s if args.run_s > 0 else float("inf")
     while time.time() < t_end:

@@ -237,3 +237,38 @@ class SimClient:
 
     def shutdown(self) -> None:
         self.command(sim_command_t.SHUTDOWN, -1)
+
+
+_OBS_FP = observation_t._get_packed_fingerprint()
+
+
+def peek_observation(data: bytes):
+    """(sim_id, env_id, episode_id, step, episode_over, instruction, queued_actions) of an encoded
+    observation_t without decoding the rest (~30x faster): lets a policy skip the observations
+    that need no answer. Relies on the field order of observation_t, which is never edited.
+    Raises ValueError for anything that is not an observation_t."""
+    import struct
+    if data[:8] != _OBS_FP:
+        raise ValueError("not an observation_t (fingerprint mismatch)")
+    pos = 16  # fingerprint, utime
+
+    def string():
+        nonlocal pos
+        (n,) = struct.unpack_from(">i", data, pos)
+        s = data[pos + 4: pos + 4 + n - 1].decode("utf-8")
+        pos += 4 + n
+        return s
+    try:
+        sim_id = string()
+        env_id, episode_id = struct.unpack_from(">iq", data, pos)
+        pos += 12
+        string()  # scene
+        pos += 8  # layout_seed
+        step, _, over = struct.unpack_from(">iib", data, pos)
+        pos += 9
+        instruction = string()
+        pos += 8  # task_index, instruction_step
+        (queued,) = struct.unpack_from(">i", data, pos)
+    except (struct.error, UnicodeDecodeError) as e:
+        raise ValueError(f"truncated observation_t: {e}") from None
+    return sim_id, env_id, episode_id, step, bool(over), instruction, queued

@@ -5,13 +5,38 @@
         --select cmi --tuples results/cmi/low_cmi.json --out data/steergen_stage
     .venv/bin/python tools/dataset.py data/steergen/steergen.rsd.zst
 
-Plans bridges from demo states of A to demo states of B (docs/steergen.md), restores A's physics
-state in the sim with B's instruction (SET_STATE), tracks the straight-line / SLERP waypoints
-closed-loop from the measured end-effector pose, keeps bridges that end within --keep-err (7-D pose
-error) and, with --follow-target, that B's scripted expert then completes. Kept bridges are logged
-(<out>/logs/*.lcmlog.zst, the sim's messages); the selected ones (--select all | cmi | random) become
-<out>/steergen.rsd.zst (source "steergen"). <out>/manifest.json records the config and every
-bridge; re-running the same command skips finished bridges. stdout: a per-pair table, the dataset.
+Plans bridges between demo states, restores A's physics state in the sim with B's instruction
+(SET_STATE at A's step), tracks the waypoints closed-loop from the measured pose (one action per
+step: (target - measured) / 0.05 m and axis-angle(R_target R_measured^T) / 0.5 rad, clipped to
+[-1, 1]; the target advances one waypoint per step, skipping waypoints already within 5 mm / 0.05;
+then up to --settle-steps at the last one), and CLOSEs the episode. Kept bridges are logged
+(<out>/logs/<id>.lcmlog.zst: SIM_INFO, the SET_STATE command, the env's observations, actions and
+events); the selected ones become <out>/steergen.rsd.zst (source "steergen"), every frame labelled
+with B's instruction. <out>/manifest.json holds the config and every bridge; re-running the same
+command skips finished bridges (bridge i of the plan always runs in env i % n_envs, so a resumed
+run gives the same manifest and dataset bytes). stdout: a per-pair table, the dataset path.
+
+- step_matched: demo j of A and demo j of B (j < --demo-pairs) at the same step k (--steps);
+  gripper open (-1). stage_matched: the source is the first frame of A's carry segment, a target is
+  one of <= --max-candidates frames (evenly spread) of B's carry segments, chosen by
+  argmin dist_to_go_m + |eef_B - eef_A|; pairs only where A and B carry the same object
+  (OBJECT_OF_TASK: bowl 1, 3, 4, 5; cream cheese 6; bottle 7, 8); gripper closed (+1), first
+  --close-steps steps holding still so the fingers close on the object.
+- carry segment = the first run of closing actions whose pads are > --grasp-opening-m apart 8
+  frames in (an object between the fingers). For tasks 3-8 this is the dataset's stage 1; for task 1
+  the dataset's stage 1 is the drawer pull (closed empty fingers) and the bowl carry is labelled 2.
+- waypoints: straight line in position, SLERP in orientation, evenly in t, as few as keep
+  neighbours <= --max-pos-m apart and <= --max-quat apart in quaternion distance
+  d(q1, q2) = min(|q1 - q2|, |q1 + q2|) = 2 sin(angle / 4) (~ angle / 2; 0.05 ~ 0.1 rad), both ends
+  included (0.1 m -> 21, 0.5 rad -> 6, no motion -> 2).
+- 7-D pose error = sqrt(|p - p_B|^2 + d(q, q_B)^2) (m and quaternion units). Kept if <= --keep-err,
+  at least one step was executed (step 0 of step-matched demos is the same home pose: nothing to
+  learn), for stage_matched the object is still held (pads apart, moved < --max-drift-m relative to
+  the gripper), and with --follow-target B's expert (tools/expert.py, same episode) then made B's
+  predicate hold within --follow-steps.
+- selection (of kept bridges): cmi = source step within --window of a low-CMI tuple (source A,
+  target B, step), using the --max-tuples lowest-CMI tuples; random = --random-keep (default: the
+  cmi count) drawn with --seed; all.
 """
 from __future__ import annotations
 
@@ -201,7 +226,8 @@ def plan(a: dict, n_tasks: int, args: Args) -> list[dict]:
                 continue
             cand = [f for e in demos[B] if (r := carry_run(a, e, args.grasp_opening_m)) for f in range(*r)]
             if len(cand) > args.max_candidates:
-                cand = [cand[i] for i in np.unique(np.linspace(0, len(cand) - 1, args.max_candidates).round().astype(int))]
+                keep = np.unique(np.linspace(0, len(cand) - 1, args.max_candidates).round().astype(int))
+                cand = [cand[i] for i in keep]
             for ea in demos[A]:
                 r = carry_run(a, ea, args.grasp_opening_m)
                 if r is None or not cand:
@@ -313,7 +339,8 @@ class Job:
             why = ("pose error" if err > a.keep_err else "object lost" if not held else
                    "no motion (already at the target)" if self.n_bridge == 0 and not a.follow_target else None)
             ok = why is None
-            self.result = {"final_error": round(err, 6), "pos_err_m": round(float(np.linalg.norm(p - self.W[-1][:3])), 6),
+            pos_err = float(np.linalg.norm(p - self.W[-1][:3]))
+            self.result = {"final_error": round(err, 6), "pos_err_m": round(pos_err, 6),
                            "quat_dist": round(quat_dist(q, self.W[-1][3:]), 6), "bridge_steps": self.n_bridge,
                            "end_step": int(o.step), "object_drift_m": None if drift is None else round(drift, 6),
                            "kept": ok, "reason": why}
@@ -386,7 +413,7 @@ def run_jobs(args: Args, url: str, todo: list, a: dict, meta: dict, finish) -> N
             cmd.command, cmd.episode_id, cmd.state = sim_command_t.CLOSE, job.episode, physics_state_t()
             data = cmd.encode()
         else:
-            data, cmd = c.encode(), c
+            data = c.encode()
         job.events.append((now_us(), SIM_CMD if c is None else ACTION, data))
         bus.lc.publish(SIM_CMD if c is None else ACTION, data)
 
@@ -444,6 +471,7 @@ def main(args: Args) -> int:
     except (OSError, ValueError) as e:
         raise UserError(f"cannot read demos {args.demos}: {e}") from None
     n_tasks = len(meta["task_instructions"])
+    select([], {}, args)                       # check the selection options before running anything
     config = dict(asdict(args), demos_sha256=digest)
     out = Path(args.out)
     manifest = load_manifest(out / "manifest.json", config)
