@@ -30,8 +30,9 @@ from PIL import Image
 
 import openpi_backend as ob
 from cli import UserError
-from simbus import ACTION, EVENT
-from resteer import action_chunk_t, event_t, image_t, observation_t
+from simbus import ACTION, EVENT, SAMPLE_REPLY, SAMPLE_REQUEST
+from resteer import (action_chunk_t, action_sample_reply_t, action_sample_request_t, event_t, image_t,
+                     observation_t)
 
 LIBERO_KEYS = {"observation/image", "observation/wrist_image", "observation/state", "prompt"}
 DROID_MAP = {
@@ -60,26 +61,34 @@ class FakeOpenpi:
     def _handler(self, ws):
         self.connections += 1
         ws.send(msgpack_numpy.packb({"policy": "fake", "action_horizon": 10}))
-        for msg in ws:
-            req = msgpack_numpy.unpackb(msg)
-            self.requests.append(req)
-            mode = self.mode
-            if mode == "drop":         # vanish mid-request: no reply, connection closed
-                self.mode = "ok"
-                return
-            if mode == "text":         # what openpi does on an exception: a str traceback, then close
-                ws.send("Traceback (most recent call last):\nValueError: boom")
-                return
-            droid = "observation/joint_position" in req
-            a = np.zeros((15, 8) if droid else (10, 7), np.float32)
-            if not droid:
-                a[:, 6] = -1.0                     # gripper open
-            a[0, 0] = len(req.get("prompt", "")) / 100
-            if mode == "nan":
-                a[3, 2] = np.nan
-            if mode == "shape":
-                a = a[:, :6]
-            ws.send(msgpack_numpy.packb({"actions": a, "server_timing": {"infer_ms": 1.0}}))
+        try:
+            for msg in ws:
+                if not self._answer(ws, msgpack_numpy.unpackb(msg)):
+                    return
+        except websockets.exceptions.ConnectionClosed:   # the client went away: fine
+            pass
+
+    def _answer(self, ws, req) -> bool:
+        """Reply to one request as the mode says; False: close the connection."""
+        self.requests.append(req)
+        mode = self.mode
+        if mode == "drop":         # vanish mid-request: no reply, connection closed
+            self.mode = "ok"
+            return False
+        if mode == "text":         # what openpi does on an exception: a str traceback, then close
+            ws.send("Traceback (most recent call last):\nValueError: boom")
+            return False
+        droid = "observation/joint_position" in req
+        a = np.zeros((15, 8) if droid else (10, 7), np.float32)
+        if not droid:
+            a[:, 6] = -1.0                     # gripper open
+        a[0, 0] = len(req.get("prompt", "")) / 100
+        if mode == "nan":
+            a[3, 2] = np.nan
+        if mode == "shape":
+            a = a[:, :6]
+        ws.send(msgpack_numpy.packb({"actions": a, "server_timing": {"infer_ms": 1.0}}))
+        return True
 
     def close(self):
         self.server.shutdown()
@@ -175,6 +184,19 @@ def test_libero_round_trip_through_the_sim(url):
         assert (first.horizon, first.dim, first.n_execute) == (10, 7, 5)
         assert abs(first.actions[0][0] - len(TASKS[3]) / 100) < 1e-6
         assert [ch.obs_step for ch in got["chunks"]][:3] == [0, 5, 10]
+        # a CMI sample request at a live state: N requests per instruction, with that state's frames
+        replies = []
+        c.bus.subscribe(SAMPLE_REPLY, action_sample_reply_t, lambda ch, m: replies.append(m))
+        r = action_sample_request_t()
+        r.utime, r.requester, r.request_id, r.observation = 1, "test", 77, c.obs[0]
+        r.n_instructions, r.instructions, r.n_samples, r.seed = 2, [TASKS[0], TASKS[9]], 3, 0
+        n0 = len(srv.requests)
+        c.bus.publish(SAMPLE_REQUEST, r)
+        rep = c.wait(lambda: replies and replies[0], "the sample reply", 10)
+        assert rep.error == "" and (rep.horizon, rep.dim, rep.n_values) == (10, 7, 2 * 3 * 70)
+        a = np.asarray(rep.actions).reshape(2, 3, 10, 7)
+        assert np.allclose(a[:, :, 0, 0], [[len(TASKS[0]) / 100] * 3, [len(TASKS[9]) / 100] * 3], atol=1e-6)
+        assert [q["prompt"] for q in srv.requests[n0:]] == [TASKS[0]] * 3 + [TASKS[9]] * 3
         assert pol.errors() == [] and not got["events"]
         assert "connected to openpi server" in pol.text()
 

@@ -208,7 +208,7 @@ class Connection:
     BACKOFF_S = (0.25, 2.0)   # first and longest wait between connection attempts
 
     def __init__(self, host: str, port: int, timeout_s: float, name: str = "policy"):
-        self.uri = host if host.startswith("ws") else f"ws://{host}:{port}"
+        self.uri = host if host.startswith(("ws://", "wss://")) else f"ws://{host}:{port}"
         self.timeout_s, self.name = timeout_s, name
         self.ws, self.metadata, self.next_try, self.delay, self.last = None, None, 0.0, self.BACKOFF_S[0], ""
 

@@ -126,7 +126,8 @@ class Server:
         if o.queued_actions or o.episode_over:   # the env moved on: nothing to answer
             self.pending.pop((o.sim_id, o.env_id), None)
             return
-        self.pending[(o.sim_id, o.env_id)] = (o, time.monotonic())
+        key = (o.sim_id, o.env_id)   # a newer observation replaces a waiting one, keeping its wait time
+        self.pending[key] = (o, self.pending[key][1] if key in self.pending else time.monotonic())
 
     def on_image(self, ch, img) -> None:
         if not self.args.sim_id or img.sim_id == self.args.sim_id:
