@@ -66,7 +66,7 @@ def _checkpoint(args: Args, tmp: str) -> tuple[str, str]:
     if args.checkpoint:
         raise cli.UserError(f"no checkpoint at {args.checkpoint}")
     from policy import model as pm
-    pol = pm.FlowPolicy(pm.ModelConfig(), pm.build_vocab(TASKS), TASKS, np.zeros(49), np.ones(49))
+    pol = pm.FlowPolicy(pm.ModelConfig(), pm.build_vocab(TASKS), TASKS, np.zeros(pm.ModelConfig().obs_dim), np.ones(pm.ModelConfig().obs_dim))
     pol.save(os.path.join(tmp, "random"))
     return os.path.join(tmp, "random"), f"random init, default size ({pol.num_params():,} params)"
 

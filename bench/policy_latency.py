@@ -64,6 +64,13 @@ def main(args: Args) -> dict:
         bus.subscribe(ACTION, action_chunk_t, lambda ch, c: got.__setitem__(c.obs_step, time.perf_counter()))
         rtt = []
         o.queued_actions, o.episode_over = 0, False
+        t_ready = time.perf_counter() + 60   # until the process is up: publish, wait for an answer
+        o.step = 999
+        while o.step not in got and time.perf_counter() < t_ready:
+            bus.publish(OBS, o)
+            t_next = time.perf_counter() + 0.2
+            while o.step not in got and time.perf_counter() < t_next:
+                bus.handle(0.01)
         for i in range(args.repeats + 20):
             o.step = 1000 + i
             t0 = time.perf_counter()

@@ -22,7 +22,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tools"))
-from simbus import OBS, Bus, SimClient  # noqa: E402
+from simbus import OBS, Bus, SimClient, peek_observation  # noqa: E402
 
 from resteer import observation_t, sim_command_t  # noqa: E402
 
@@ -61,17 +61,18 @@ def drive(url: str, envs: int, threads: int, window_s: float) -> float:
         counted = {"n": 0, "on": False}
         seeds = iter(range(10**6))
 
-        def on_obs(ch, o):
-            if o.sim_id != "bench":
+        def on_obs(ch, data):  # peek at the header only, like the policy process does
+            sim_id, env, _, _, over, _, queued = peek_observation(data)
+            if sim_id != "bench":
                 return
             if counted["on"]:
                 counted["n"] += 1
-            if o.episode_over:
-                sim.command(sim_command_t.RESET, o.env_id, episode_id=next(seeds), layout_seed=o.env_id,
+            if over:
+                sim.command(sim_command_t.RESET, env, episode_id=next(seeds), layout_seed=env,
                             instruction=sim.info.task_instructions[3], step_limit=300, warmup_steps=10)
-            elif o.queued_actions == 0:
-                sim.send_chunk(o, zeros, 5)
-        bus.subscribe(OBS, observation_t, on_obs)
+            elif queued == 0:
+                sim.send_chunk(observation_t.decode(data), zeros, 5)
+        bus.lc.subscribe(OBS, on_obs).set_queue_capacity(10000)
         for e in range(envs):
             sim.command(sim_command_t.RESET, e, episode_id=next(seeds), layout_seed=e,
                         instruction=sim.info.task_instructions[3], step_limit=300, warmup_steps=10)

@@ -8,7 +8,8 @@ fixture positions n_fix x 3, fixture_joint_pos n_fj -> 49 values for libero_goal
 the checkpoint's mean/std (std floored at STD_FLOOR) and clipped to +-CLIP.
 Action head: flow matching as in pi0. x0 ~ N(0, I) over a 10 x 7 chunk, x_t = (1-t) x0 + t x1,
 the network predicts the velocity x1 - x0; sampling integrates it from t=0 to 1 with 10 Euler
-steps and clips to [-1, 1]. n samples per state come from one batched call.
+steps, un-normalises per action dimension (mean/std of the training actions) and clips to
+[-1, 1]. n samples per state come from one batched call.
 Velocity MLP: [x_t, time embedding, observation embedding] -> hidden layers, each followed by
 FiLM (h * (1 + gamma_l) + beta_l) from the instruction: lower-case whitespace words -> learned
 embeddings, mean-pooled -> MLP -> (gamma_l, beta_l) for every layer. A word outside the training
@@ -36,6 +37,7 @@ FORMAT = "resteer-policy"
 FORMAT_VERSION = 1
 CONFIG, WEIGHTS = "config.json", "weights.npz"
 STD_FLOOR = 1e-2   # m / rad / unit quaternion: features varying less than this are not amplified
+ACT_STD_FLOOR = 1e-2  # action units: dimensions varying less than this are not amplified
 CLIP = 10.0        # normalised features are clipped to +-CLIP standard deviations
 
 
@@ -49,7 +51,7 @@ class UnknownInstruction(ValueError):
 
 @dataclass
 class ModelConfig:
-    obs_dim: int = 49        # feature vector length (features())
+    obs_dim: int = 71        # feature vector length (features())
     horizon: int = 10        # actions per chunk
     action_dim: int = 7      # OSC_POSE action size
     hidden: int = 256        # width of the velocity MLP
@@ -67,18 +69,22 @@ def _canon(q: np.ndarray) -> np.ndarray:
     return np.where(q[..., :1] < 0, -q, q)
 
 
+FEATURE_KEYS = ("eef_pos", "eef_quat", "gripper_opening_m", "gripper_command", "object_pose", "fixture_pose",
+                "fixture_joint_pos")
+
+
 def features(obs: dict) -> np.ndarray:
     """(B, D) float32 features from a dict of arrays with a leading batch axis (or none).
 
-    Keys: eef_pos (B,3), eef_quat (B,4 wxyz), gripper_opening_m (B,), object_pose (B,n,7),
-    fixture_pose (B,m,7), fixture_joint_pos (B,k). Raises ValueError on missing keys,
-    inconsistent shapes or non-finite values (naming the field and the first bad row)."""
-    need = ("eef_pos", "eef_quat", "gripper_opening_m", "object_pose", "fixture_pose",
-            "fixture_joint_pos")
-    missing = [k for k in need if k not in obs]
+    Keys: eef_pos (B,3), eef_quat (B,4 wxyz), gripper_opening_m (B,), gripper_command (B,) (the last
+    gripper command, -1 open / +1 close), object_pose (B,n,7), fixture_pose (B,m,7), fixture_joint_pos
+    (B,k). Besides the absolute values, object and fixture positions relative to the end-effector are
+    included (what a reaching motion depends on). Raises ValueError on missing keys, inconsistent
+    shapes or non-finite values (naming the field and the first bad row)."""
+    missing = [k for k in FEATURE_KEYS if k not in obs]
     if missing:
         raise ValueError(f"observation lacks {', '.join(missing)}")
-    a = {k: np.asarray(obs[k], np.float64) for k in need}
+    a = {k: np.asarray(obs[k], np.float64) for k in FEATURE_KEYS}
     if a["eef_pos"].ndim == 1:                       # a single observation
         a = {k: v[None] for k, v in a.items()}
     b = a["eef_pos"].shape[0]
@@ -89,12 +95,14 @@ def features(obs: dict) -> np.ndarray:
         if bad.any():
             raise ValueError(f"non-finite {k} in observation row {int(np.argmax(bad))} "
                              f"({int(bad.sum())} of {b} rows)")
+    eef = a["eef_pos"].reshape(b, 1, 3)
     obj = a["object_pose"].reshape(b, -1, 7)
+    fix = a["fixture_pose"].reshape(b, -1, 7)[..., :3]
     obj = np.concatenate([obj[..., :3], _canon(obj[..., 3:])], axis=-1)
     parts = [a["eef_pos"].reshape(b, 3), _canon(a["eef_quat"].reshape(b, 4)),
-             a["gripper_opening_m"].reshape(b, 1), obj.reshape(b, -1),
-             a["fixture_pose"].reshape(b, -1, 7)[..., :3].reshape(b, -1),
-             a["fixture_joint_pos"].reshape(b, -1)]
+             a["gripper_opening_m"].reshape(b, 1), a["gripper_command"].reshape(b, 1), obj.reshape(b, -1),
+             fix.reshape(b, -1), a["fixture_joint_pos"].reshape(b, -1),
+             (obj[..., :3] - eef).reshape(b, -1), (fix - eef).reshape(b, -1)]
     return np.concatenate(parts, axis=1).astype(np.float32)
 
 
@@ -102,6 +110,7 @@ def obs_batch(msgs) -> dict:
     """The features() dict of a list of observation_t messages (the live policy process)."""
     return {"eef_pos": [m.eef_pos for m in msgs], "eef_quat": [m.eef_quat for m in msgs],
             "gripper_opening_m": [m.gripper_opening_m for m in msgs],
+            "gripper_command": [m.gripper_command for m in msgs],
             "object_pose": [m.object_pose for m in msgs],
             "fixture_pose": [m.fixture_pose for m in msgs],
             "fixture_joint_pos": [m.fixture_joint_pos for m in msgs]}
@@ -128,13 +137,22 @@ def _mlp(sizes: list[int]) -> nn.Sequential:
 
 class FlowPolicy(nn.Module):
     def __init__(self, cfg: ModelConfig, vocab: list[str], instructions: list[str],
-                 obs_mean, obs_std, info: dict | None = None):
+                 obs_mean, obs_std, info: dict | None = None, act_mean=None, act_std=None):
         super().__init__()
         self.cfg, self.vocab, self.instructions = cfg, list(vocab), list(instructions)
         self.info = dict(info or {})            # training config, dataset hashes, ... (JSON)
         self.word_id = {w: i + 1 for i, w in enumerate(self.vocab)}
         self.obs_mean = torch.as_tensor(np.asarray(obs_mean, np.float32)).reshape(cfg.obs_dim)
         self.obs_std = torch.as_tensor(np.maximum(np.asarray(obs_std, np.float32), STD_FLOOR))
+        # per-dimension action normalisation: the flow runs on (action - act_mean) / act_std so the
+        # unit noise has the same scale relative to every action dimension (rotation deltas are
+        # ~0.04, the gripper +-1); sample() maps back. Defaults (0, 1) = no normalisation.
+        ad = cfg.action_dim
+        self.act_mean = torch.as_tensor(np.zeros(ad, np.float32) if act_mean is None else
+                                        np.asarray(act_mean, np.float32)).reshape(ad)
+        self.act_std = torch.as_tensor(np.ones(ad, np.float32) if act_std is None else
+                                       np.maximum(np.asarray(act_std, np.float32), ACT_STD_FLOOR)
+                                       ).reshape(ad)
         h, a = cfg.hidden, cfg.horizon * cfg.action_dim
         self.words = nn.Embedding(len(self.vocab) + 1, cfg.word_dim, padding_idx=0)
         self.lang = _mlp([cfg.word_dim, cfg.lang_hidden, 2 * cfg.layers * h])
@@ -202,8 +220,15 @@ class FlowPolicy(nn.Module):
                 h = torch.nn.functional.silu(self.hidden[i](h))
         return self.out(h)
 
+    def normalize_actions(self, chunks: torch.Tensor) -> torch.Tensor:
+        """(B, H*A) raw action chunks -> the flow's normalised space."""
+        b = chunks.shape[0]
+        return ((chunks.view(b, self.cfg.horizon, self.cfg.action_dim) - self.act_mean)
+                / self.act_std).reshape(b, -1)
+
     def loss(self, obs_n, tokens, x1, x0, t) -> torch.Tensor:
-        """Flow-matching MSE for chunks x1 (B, H*A), noise x0 and times t (B,)."""
+        """Flow-matching MSE for normalised chunks x1 (B, H*A) (normalize_actions), noise x0 and
+        times t (B,)."""
         xt = (1 - t[:, None]) * x0 + t[:, None] * x1
         v = self.velocity(xt.unsqueeze(1), self.temb(t).unsqueeze(1),
                           self.context(obs_n, tokens)).squeeze(1)
@@ -242,7 +267,8 @@ class FlowPolicy(nn.Module):
         t_terms = self.temb(torch.arange(k, dtype=torch.float32) * dt)
         for i in range(k):
             x = x.add_(self.velocity(x, t_terms[i], ctx), alpha=dt)
-        return x.clamp_(-1.0, 1.0).view(b, n, cfg.horizon, cfg.action_dim).numpy().copy()
+        x = x.view(b, n, cfg.horizon, cfg.action_dim) * self.act_std + self.act_mean
+        return x.clamp_(-1.0, 1.0).numpy().copy()
 
     def num_params(self) -> int:
         return sum(p.numel() for p in self.parameters())
@@ -251,7 +277,8 @@ class FlowPolicy(nn.Module):
         return {"format": FORMAT, "format_version": FORMAT_VERSION, "model": asdict(self.cfg),
                 "vocab": self.vocab, "instructions": self.instructions,
                 "norm": {"obs_mean": self.obs_mean.tolist(),
-                         "obs_std": self.obs_std.tolist(), "std_floor": STD_FLOOR, "clip": CLIP},
+                         "obs_std": self.obs_std.tolist(), "std_floor": STD_FLOOR, "clip": CLIP,
+                         "act_mean": self.act_mean.tolist(), "act_std": self.act_std.tolist()},
                 "params": self.num_params(), "info": self.info}
 
     def save(self, path: str) -> None:
@@ -333,7 +360,8 @@ def load(path: str) -> FlowPolicy:
     try:
         cfg = ModelConfig(**config["model"])
         pol = FlowPolicy(cfg, config["vocab"], config["instructions"],
-                         config["norm"]["obs_mean"], config["norm"]["obs_std"], config.get("info"))
+                         config["norm"]["obs_mean"], config["norm"]["obs_std"], config.get("info"),
+                         config["norm"].get("act_mean"), config["norm"].get("act_std"))
         w = arrays[WEIGHTS]
     except (KeyError, TypeError, ValueError, RuntimeError) as e:
         raise CheckpointError(f"{path}: bad {CONFIG}: {e!r}") from None

@@ -151,7 +151,7 @@ def setup(tmp_path_factory):
     torch.manual_seed(0)
     d = tmp_path_factory.mktemp("cmi")
     cfg = pm.ModelConfig(hidden=64, obs_hidden=64, word_dim=16, lang_hidden=64, time_dim=16)
-    pol = pm.FlowPolicy(cfg, pm.build_vocab(TASKS), TASKS, np.zeros(49), np.full(49, 0.2))
+    pol = pm.FlowPolicy(cfg, pm.build_vocab(TASKS), TASKS, np.zeros(cfg.obs_dim), np.full(cfg.obs_dim, 0.2))
     pol.save(str(d / "ckpt"))
     log = d / "session.lcmlog"
     lcmlog.write(str(log), _events())

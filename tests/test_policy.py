@@ -28,7 +28,7 @@ def synthetic(path, episodes=6, length=25, seed=0):
     """A small dataset in the tools/dataset.py layout; actions depend on state and task."""
     rng = np.random.default_rng(seed)
     cols = {k: [] for k in ("episode", "step", "task_id", "action", "eef_pos", "eef_quat",
-                            "gripper_opening_m", "object_pose", "fixture_pose",
+                            "gripper_opening_m", "gripper_command", "object_pose", "fixture_pose",
                             "fixture_joint_pos")}
     for e in range(episodes):
         task = e % len(TASKS)
@@ -41,7 +41,7 @@ def synthetic(path, episodes=6, length=25, seed=0):
             obj = np.concatenate([rng.uniform(-0.3, 0.3, (4, 3)), rng.normal(size=(4, 4))], 1)
             for k, v in (("episode", e), ("step", s), ("task_id", task), ("action", act),
                          ("eef_pos", pos), ("eef_quat", q / np.linalg.norm(q)),
-                         ("gripper_opening_m", 0.04), ("object_pose", obj),
+                         ("gripper_opening_m", 0.04), ("gripper_command", -1.0), ("object_pose", obj),
                          ("fixture_pose", fix), ("fixture_joint_pos", rng.uniform(0, .1, 4))):
                 cols[k].append(np.copy(v))
             pos = pos + 0.05 * act[:3]
@@ -110,9 +110,9 @@ def test_sample_shape_and_determinism(trained):
 def test_features_dataset_and_live_agree(data):
     arrays, _ = dataset.load(str(data[0] / "a.rsd.zst"))
     f = pm.features(arrays)
-    assert f.shape == (data[1], 49)
+    assert f.shape == (data[1], 71)
     assert (f[:, 3] >= 0).all()                                  # canonical eef quaternion
-    one = {k: arrays[k][4] for k in ("eef_pos", "eef_quat", "gripper_opening_m",
+    one = {k: arrays[k][4] for k in ("eef_pos", "eef_quat", "gripper_opening_m", "gripper_command",
                                      "object_pose", "fixture_pose", "fixture_joint_pos")}
     assert np.array_equal(pm.features(one)[0], f[4])
 
@@ -127,6 +127,7 @@ def test_features_from_observation_messages(data):
         o.object_names, o.fixture_names, o.fixture_joint_names = ["o"] * 4, ["f"] * 3, ["j"] * 4
         o.eef_pos, o.eef_quat = arrays["eef_pos"][i].tolist(), arrays["eef_quat"][i].tolist()
         o.gripper_opening_m = float(arrays["gripper_opening_m"][i])
+        o.gripper_command = float(arrays["gripper_command"][i])
         o.object_pose = arrays["object_pose"][i].tolist()
         o.fixture_pose = arrays["fixture_pose"][i].tolist()
         o.fixture_joint_pos = arrays["fixture_joint_pos"][i].tolist()
@@ -141,17 +142,18 @@ def test_unknown_instruction(trained):
     msg = str(e.value)
     assert "'spoon'" in msg and TASKS[3] in msg
     with pytest.raises(pm.UnknownInstruction):
-        pol.sample(np.zeros((1, 49), np.float32), ["fly away"], n=1)
+        pol.sample(np.zeros((1, 71), np.float32), ["fly away"], n=1)
 
 
 def test_nan_features_error(trained):
     pol = pm.load(str(trained / "policy"))
     obs = {"eef_pos": [0.1, np.nan, 0.2], "eef_quat": [1, 0, 0, 0], "gripper_opening_m": 0.04,
+           "gripper_command": -1.0,
            "object_pose": np.zeros((4, 7)), "fixture_pose": np.zeros((3, 7)),
            "fixture_joint_pos": np.zeros(4)}
     with pytest.raises(ValueError, match="non-finite eef_pos"):
         pm.features(obs)
-    bad = np.zeros((2, 49), np.float32)
+    bad = np.zeros((2, 71), np.float32)
     bad[1, 5] = np.inf
     with pytest.raises(ValueError, match="non-finite"):
         pol.sample(bad, pol.tokenize(TASKS[:2]), n=2)
@@ -180,7 +182,7 @@ def test_checkpoint_round_trip_and_corruption(trained, tmp_path):
     pol = pm.load(str(trained / "policy"))
     pol.save(str(tmp_path / "p"))
     pol2 = pm.load(str(tmp_path / "p"))
-    feats = np.zeros((2, 49), np.float32)
+    feats = np.zeros((2, 71), np.float32)
     assert np.array_equal(pol.sample(feats, TASKS[:2], 3, seed=1),
                           pol2.sample(feats, TASKS[:2], 3, seed=1))
     cfg = json.loads((tmp_path / "p" / "config.json").read_text())

@@ -28,7 +28,7 @@ import numpy as np
 
 from cli import UserError
 from openpi_backend import Unavailable
-from simbus import ACTION, EVENT, IMAGE_PREFIX, OBS, SAMPLE_REPLY, SAMPLE_REQUEST, Bus, now_us
+from simbus import ACTION, EVENT, IMAGE_PREFIX, OBS, SAMPLE_REPLY, SAMPLE_REQUEST, Bus, now_us, peek_observation
 
 from resteer import (action_chunk_t, action_sample_reply_t, action_sample_request_t, event_t,
                      image_t, observation_t)
@@ -49,6 +49,7 @@ class Args:
     seed: int = 0                  # sampling seed
     policy_id: str = "policy"      # our id in events and sample replies
     threads: int = 1               # torch threads
+    noise_scale: float = 1.0       # scale of the flow's initial noise (< 1 = closer to the mode)
     run_s: float = 0.0             # exit after this many seconds (0 = until killed)
 
 
@@ -59,7 +60,8 @@ def row_seed(seed: int, o) -> int:
 
 
 class LocalBackend:
-    def __init__(self, checkpoint: str, threads: int):
+    def __init__(self, checkpoint: str, threads: int, noise_scale: float = 1.0):
+        self.noise_scale = noise_scale
         import torch
         from policy import model as pm
         torch.set_num_threads(threads)
@@ -78,7 +80,7 @@ class LocalBackend:
         tokens = self.model.tokenize([o.instruction for o in obs])
         h, a = self.shape
         noise = self.torch.stack([self.torch.randn(1, h * a, generator=self.torch.Generator().manual_seed(s))
-                                  for s in seeds])
+                                  for s in seeds]) * self.noise_scale
         return self.model.sample(feats, tokens, n=1, noise=noise)[:, 0]
 
     def samples(self, o, instructions: list[str], n: int, seed: int) -> np.ndarray:
@@ -119,6 +121,21 @@ class Server:
         if e.kind != self.down:
             self.down = e.kind
             self.error(None, "server", str(e))
+
+    def on_obs_raw(self, ch, data: bytes) -> None:
+        """Peek at the header first: most observations (queued actions left) need no full decode."""
+        try:
+            sim_id, env_id, _, _, over, _, queued = peek_observation(data)
+            if self.args.sim_id and sim_id != self.args.sim_id:
+                return
+            if queued or over:   # the env moved on: nothing to answer
+                self.pending.pop((sim_id, env_id), None)
+                return
+            o = observation_t.decode(data)
+        except ValueError as e:
+            self.error(None, "decode", f"{ch}: cannot decode {len(data)} bytes as observation_t: {e}")
+            return
+        self.on_obs(ch, o)
 
     def on_obs(self, ch, o) -> None:
         if self.args.sim_id and o.sim_id != self.args.sim_id:
@@ -223,7 +240,7 @@ class Server:
 
 def main(args: Args) -> int:
     if args.backend == "local":
-        backend = LocalBackend(args.checkpoint, args.threads)
+        backend = LocalBackend(args.checkpoint, args.threads, args.noise_scale)
     elif args.backend == "openpi":
         from openpi_backend import OpenpiBackend
         backend = OpenpiBackend(args)
@@ -231,7 +248,7 @@ def main(args: Args) -> int:
         raise UserError(f"unknown backend '{args.backend}' (local, openpi)")
     bus = Bus(args.lcm_url)
     srv = Server(args, bus, backend)
-    bus.subscribe(OBS, observation_t, srv.on_obs)
+    bus.lc.subscribe(OBS, srv.on_obs_raw).set_queue_capacity(10000)
     bus.subscribe(SAMPLE_REQUEST, action_sample_request_t, srv.on_sample_request, queue_capacity=100)
     for cam in getattr(backend, "cameras", ()):
         bus.subscribe(IMAGE_PREFIX + cam.upper(), image_t, srv.on_image, queue_capacity=1000)

@@ -62,6 +62,7 @@ class Args:
     pad: str = "hold"           # chunk padding past the episode end: hold or repeat
     hidden: int = 256           # velocity MLP width
     layers: int = 3             # velocity MLP hidden layers
+    act_norm: bool = True       # normalise each action dimension to zero mean / unit std
     seed: int = 0               # seed of the init, frame order, noise and flow times
     threads: int = 1            # torch threads (part of the result: fixed for determinism)
     ckpt_every: int = 1000      # steps between resumable checkpoints
@@ -201,7 +202,8 @@ def save_state(out, step, a, pol, ema, opt, rng, losses, wall, infos) -> None:
     for d in sorted(Path(out).glob("state-*"))[:-1]:         # keep the newest only
         shutil.rmtree(d, ignore_errors=True)
     pol_ema = pm.FlowPolicy(pol.cfg, pol.vocab, pol.instructions, pol.obs_mean, pol.obs_std,
-                            {"train": cfg["train"], "datasets": infos, "step": step})
+                            {"train": cfg["train"], "datasets": infos, "step": step},
+                            pol.act_mean, pol.act_std)
     pol_ema.load_state_dict(ema)
     pol_ema.save(os.path.join(out, "policy"))
     k = 50
@@ -231,8 +233,13 @@ def main(a: Args) -> int:
     mean = (wf * feats).sum(0) / wf.sum()
     std = np.sqrt((wf * (feats - mean) ** 2).sum(0) / wf.sum())
     cfg0.obs_dim = feats.shape[1]
+    if a.act_norm:       # per-dimension action stats of the training mix
+        amean = (wf * acts).sum(0) / wf.sum()
+        astd = np.sqrt((wf * (acts - amean) ** 2).sum(0) / wf.sum())
+    else:
+        amean, astd = np.zeros(acts.shape[1]), np.ones(acts.shape[1])
     torch.manual_seed(a.seed)
-    pol = pm.FlowPolicy(cfg0, pm.build_vocab(texts), texts, mean, std)
+    pol = pm.FlowPolicy(cfg0, pm.build_vocab(texts), texts, mean, std, None, amean, astd)
     tokens = torch.from_numpy(pol.tokenize(texts))
     obs_n = pol.normalize(feats)
     opt = torch.optim.AdamW(pol.parameters(), lr=a.lr, weight_decay=a.weight_decay, foreach=False)
@@ -277,7 +284,7 @@ def main(a: Args) -> int:
             x1 = acts[cidx[idx]]
             if a.pad == "hold":
                 x1[..., :6][pads[idx]] = 0.0
-            x1 = torch.from_numpy(x1.reshape(a.batch, hz))
+            x1 = pol.normalize_actions(torch.from_numpy(x1.reshape(a.batch, hz)))
             x0 = torch.from_numpy(rng.standard_normal((a.batch, hz), np.float32))
             t = (0.999 * (1 - rng.beta(1.5, 1.0, a.batch)) if a.t_dist == "beta"
                  else rng.random(a.batch))
