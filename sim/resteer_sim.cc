@@ -338,7 +338,10 @@ class Daemon {
         osc::apply(m_, d, arm_, g, e.scratch);
         mj_step2(m_, d);
       }
-      mj_forward(m_, d);
+      // positions and contacts of the new state for the observation and the predicates (the next
+      // mj_step1 recomputes everything, so no full mj_forward is needed here)
+      mj_kinematics(m_, d);
+      mj_collision(m_, d);
       int bad = d->warning[mjWARN_BADQACC].number;
       if (bad != e.bad_qacc) {
         e.bad_qacc = bad;

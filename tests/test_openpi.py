@@ -196,7 +196,8 @@ def test_libero_round_trip_through_the_sim(url):
         assert rep.error == "" and (rep.horizon, rep.dim, rep.n_values) == (10, 7, 2 * 3 * 70)
         a = np.asarray(rep.actions).reshape(2, 3, 10, 7)
         assert np.allclose(a[:, :, 0, 0], [[len(TASKS[0]) / 100] * 3, [len(TASKS[9]) / 100] * 3], atol=1e-6)
-        assert [q["prompt"] for q in srv.requests[n0:]] == [TASKS[0]] * 3 + [TASKS[9]] * 3
+        # (the episode keeps running meanwhile: its own chunk requests carry TASKS[3])
+        assert [q["prompt"] for q in srv.requests[n0:] if q["prompt"] != TASKS[3]] == [TASKS[0]] * 3 + [TASKS[9]] * 3
         assert pol.errors() == [] and not got["events"]
         assert "connected to openpi server" in pol.text()
 
