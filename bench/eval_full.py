@@ -1,0 +1,88 @@
+"""The full steerability protocol on this machine vs its physics ceiling, in one run.
+
+    unshare --net sh -c 'ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec "$@"' sh \
+        .venv/bin/python bench/eval_full.py --checkpoint ckpt/base/policy --out results/eval_full
+
+Starts a sim daemon (--envs, --threads) and the policy process on a private bus, runs
+tools/evaluate.py over the full grid (k in {0, 5, ..., 95} x 10 targets x --repeats per
+source; 10 repeats = 18,000 cross-task + 2,000 same-task rollouts) and measures, in the
+same run, raw mj_step on the same model with as many concurrent processes as threads.
+Ceiling wall time = physics steps the evaluation needed (warm-up + policy steps, x 25
+substeps) / raw rate; fraction of the ceiling = ceiling wall time / actual wall time.
+--repeats 1 runs a tenth of the grid; the table also extrapolates to 10 repeats.
+Resumable (the evaluator resumes); the wall time counts only this run's rollouts.
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tools"))
+import evaluate  # noqa: E402
+
+SUBSTEPS = 25
+
+
+@dataclass
+class Args:
+    checkpoint: str = "ckpt/base/policy"   # policy to evaluate
+    out: str = "results/eval_full"         # evaluator output directory
+    repeats: int = 10                      # rollouts per (source, target, k): 10 = the full protocol
+    envs: int = 16                         # sim envs
+    threads: int = 2                       # sim physics threads
+    raw_steps: int = 40000                 # mj_step calls per raw measurement process
+    url: str = "udpm://239.255.76.67:7971?ttl=0"  # private bus
+
+
+def raw_rate(procs: int, steps: int) -> float:
+    ps = [subprocess.Popen([str(ROOT / "build" / "resteer-sim"), "--lcm-url", "memq://", "--bench-raw-steps",
+                            str(steps)], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+          for _ in range(procs)]
+    return sum(float(p.communicate()[0].split()[1]) for p in ps)
+
+
+def main(args: Args) -> dict:
+    raw_before = raw_rate(args.threads, args.raw_steps)
+    sim = subprocess.Popen([str(ROOT / "build" / "resteer-sim"), "--lcm-url", args.url, "--sim-id", "bench",
+                            "--envs", str(args.envs), "--threads", str(args.threads)], stderr=subprocess.DEVNULL)
+    pol = subprocess.Popen([sys.executable, str(ROOT / "tools" / "serve_policy.py"), "--lcm-url", args.url,
+                            "--checkpoint", args.checkpoint, "--threads", "1"], stderr=subprocess.DEVNULL)
+    out = Path(args.out)
+    done_before = set()
+    if (out / "rollouts.jsonl").exists():
+        done_before = {json.loads(x)["seed"] for x in (out / "rollouts.jsonl").read_text().splitlines() if x}
+    try:
+        time.sleep(4)
+        t0 = time.time()
+        evaluate.main(evaluate.Args(out=args.out, lcm_url=args.url, repeats=args.repeats, discover_s=1.5))
+        wall = time.time() - t0
+    finally:
+        sim.kill()
+        pol.kill()
+    raw_after = raw_rate(args.threads, args.raw_steps)
+    raw = (raw_before + raw_after) / 2
+    recs = [json.loads(x) for x in (out / "rollouts.jsonl").read_text().splitlines() if x]
+    new = [r for r in recs if r["seed"] not in done_before]
+    warmup = 10
+    steps = sum(r["steps"] + warmup for r in new)
+    ceiling_wall = steps * SUBSTEPS / raw
+    scale = 10 / args.repeats
+    res = {"rollouts": len(new), "wall_s": wall, "rollouts_per_s": len(new) / wall, "control_steps": steps,
+           "mj_steps": steps * SUBSTEPS, "raw_mj_step_per_s": raw, "ceiling_wall_s": ceiling_wall,
+           "fraction_of_ceiling": ceiling_wall / wall, "projected_full_wall_s": wall * scale,
+           "projected_full_ceiling_s": ceiling_wall * scale, "envs": args.envs, "threads": args.threads}
+    print("| measure | value |\n|---|---|")
+    for k, v in res.items():
+        print(f"| {k} | {v:.3f} |" if isinstance(v, float) else f"| {k} | {v} |")
+    (out / "bench_eval_full.json").write_text(json.dumps(res, indent=1))
+    return res
+
+
+if __name__ == "__main__":
+    from cli import run
+    run(main, Args, __doc__)
