@@ -171,6 +171,7 @@ struct Env {
   std::string step_error;  // set by a failed physics step
   int bad_qacc = 0;
   int64_t waiting_since_us = 0;
+  bool render_due = false;  // an observation was published from the pool; render its frames
 };
 
 class Daemon {
@@ -254,8 +255,19 @@ class Daemon {
           continue;
         }
       }
-      pool_->run(int(ready.size()), [&](int k) { step_env(envs_[ready[k]]); });
-      for (int id : ready) after_step(envs_[id]);
+      // physics and the per-env protocol (observation building, encoding, publishing: LCM's
+      // publish is thread-safe) run on the pool; only rendering (one GL context) stays here
+      in_pool_ = true;
+      pool_->run(int(ready.size()), [&](int k) {
+        step_env(envs_[ready[k]]);
+        after_step(envs_[ready[k]]);
+      });
+      in_pool_ = false;
+      for (int id : ready)
+        if (envs_[id].render_due) {
+          envs_[id].render_due = false;
+          publish_images(envs_[id]);
+        }
     }
     publish_info();
     return 0;
@@ -522,7 +534,10 @@ class Daemon {
     lcm_.publish("RESTEER_OBS", &o);
     if (!fresh) return;
     steps_total_++;
-    publish_images(e);
+    if (in_pool_)
+      e.render_due = renderer_.ready;
+    else
+      publish_images(e);
   }
 
   void publish_images(Env& e) {
@@ -850,7 +865,7 @@ class Daemon {
       s.env_episode_id.push_back(e.episode);
       s.env_step.push_back(e.step);
     }
-    s.control_steps_total = steps_total_;
+    s.control_steps_total = steps_total_.load();
     s.rejected_messages = rejected_ + stale_;
     lcm_.publish("RESTEER_SIM_INFO", &s);
   }
@@ -865,7 +880,9 @@ class Daemon {
   Renderer renderer_;
   std::vector<std::pair<std::string, int>> cams_;
   bool shutdown_ = false;
-  int64_t steps_total_ = 0, rejected_ = 0, stale_ = 0, next_republish_ = 0;
+  std::atomic<int64_t> steps_total_{0};
+  int64_t rejected_ = 0, stale_ = 0, next_republish_ = 0;
+  bool in_pool_ = false;  // after_step runs on pool threads: defer rendering to the main thread
 };
 
 int main(int argc, char** argv) {

@@ -198,3 +198,47 @@ def test_checkpoint_round_trip_and_corruption(trained, tmp_path):
     (tmp_path / "p" / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(pm.CheckpointError, match="version 99"):
         pm.load(str(tmp_path / "p"))
+
+
+def test_action_normalization(data, trained, tmp_path):
+    """The flow runs on per-dimension standardised actions; stats are saved and undone at sampling."""
+    arrays, _ = dataset.load(str(data[0] / "a.rsd.zst"))
+    pol = pm.load(str(trained / "policy"))
+    cfg = json.loads((trained / "policy" / "config.json").read_text())
+    std = np.asarray(cfg["norm"]["act_std"])
+    assert len(cfg["norm"]["act_mean"]) == 7 and (std >= pm.ACT_STD_FLOOR * (1 - 1e-6)).all()
+    assert np.allclose(pol.act_mean.numpy(), cfg["norm"]["act_mean"])
+    chunk = np.tile(arrays["action"][:10].reshape(1, 70), (2, 1)).astype(np.float32)
+    import torch
+    z = pol.normalize_actions(torch.from_numpy(chunk)).numpy().reshape(2, 10, 7)
+    assert np.allclose(z * pol.act_std.numpy() + pol.act_mean.numpy(), chunk.reshape(2, 10, 7), atol=1e-5)
+    # zero noise and a zero velocity field give exactly the un-normalised mean action
+    with torch.no_grad():
+        pol.out.weight.zero_()
+        pol.out.bias.zero_()
+    x = pol.sample(np.zeros((1, 71), np.float32), TASKS[:1], n=1,
+                   noise=torch.zeros(1, 1, 70))
+    assert np.allclose(x[0, 0], np.clip(pol.act_mean.numpy(), -1, 1)[None].repeat(10, 0), atol=1e-6)
+    # a checkpoint without action stats (older format) loads as the identity normalisation
+    del cfg["norm"]["act_mean"], cfg["norm"]["act_std"]
+    old = pm.FlowPolicy(pm.ModelConfig(**cfg["model"]), cfg["vocab"], cfg["instructions"],
+                        cfg["norm"]["obs_mean"], cfg["norm"]["obs_std"])
+    assert np.array_equal(old.act_mean.numpy(), np.zeros(7)) and np.array_equal(old.act_std.numpy(), np.ones(7))
+    # --no-act-norm trains without normalisation
+    out = tmp_path / "nonorm"
+    assert train_bc.main(args(data[0], out, act_norm=False, steps=4)) == 0
+    c2 = json.loads((out / "policy" / "config.json").read_text())
+    assert c2["norm"]["act_mean"] == [0.0] * 7 and c2["norm"]["act_std"] == [1.0] * 7
+
+
+def test_optional_joint_velocity_features(data, trained):
+    arrays, _ = dataset.load(str(data[0] / "a.rsd.zst"))
+    obs = {k: arrays[k][:5] for k in pm.FEATURE_KEYS}
+    base = pm.features(obs)
+    jv = np.random.default_rng(0).normal(size=(5, 7))
+    wide = pm.features(dict(obs, joint_vel=jv))
+    assert wide.shape == (5, 78) and np.array_equal(wide[:, :71], base)
+    assert np.allclose(wide[:, 71:], jv)
+    assert np.array_equal(pm.features(dict(obs, joint_vel=jv), optional=False), base)
+    pol = pm.load(str(trained / "policy"))          # a 71-feature policy ignores trailing columns
+    assert np.array_equal(pol.sample(wide, TASKS[:5], 2, seed=3), pol.sample(base, TASKS[:5], 2, seed=3))

@@ -51,7 +51,7 @@ RUNTIME = ("out", "stop_at", "ckpt_every", "progress")   # do not change the res
 class Args:
     data: str = ""              # dataset files with co-training weights: a.rsd.zst:1,b.rsd.zst:3
     out: str = ""               # output directory (policy/, state-*/, loss.csv, loss.png)
-    steps: int = 20000          # optimizer steps
+    steps: int = 28000          # optimizer steps (~13 min at 1 thread on the 2-core box)
     batch: int = 256            # examples per step
     lr: float = 3e-4            # peak learning rate
     min_lr_ratio: float = 0.1   # final learning rate / peak of the cosine schedule
@@ -62,6 +62,7 @@ class Args:
     pad: str = "hold"           # chunk padding past the episode end: hold or repeat
     hidden: int = 256           # velocity MLP width
     layers: int = 3             # velocity MLP hidden layers
+    joint_vel: bool = False     # also observe the arm joint velocities (tried: lower loss but worse closed loop, 0.41 vs 0.56)
     act_norm: bool = True       # normalise each action dimension to zero mean / unit std
     seed: int = 0               # seed of the init, frame order, noise and flow times
     threads: int = 1            # torch threads (part of the result: fixed for determinism)
@@ -106,7 +107,7 @@ def chunk_index(episode: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarr
     return np.minimum(raw, last[:, None]), raw > last[:, None]
 
 
-def load_data(specs, horizon: int):
+def load_data(specs, horizon: int, joint_vel: bool = False):
     """Concatenated training arrays of all datasets plus per-dataset info."""
     feats, acts, cidx, pads, texts, frame_text, infos = [], [], [], [], [], [], []
     off = 0
@@ -121,7 +122,7 @@ def load_data(specs, horizon: int):
         if tid.min() < 0 or tid.max() >= len(tasks) or not all(tasks[t] for t in np.unique(tid)):
             raise cli.UserError(f"{path}: frames with a task id without an instruction")
         try:
-            f = pm.features(a)
+            f = pm.features(a, optional=joint_vel)
             ci, pad = chunk_index(a["episode"], horizon)
         except ValueError as e:
             raise cli.UserError(f"{path}: {e}") from None
@@ -226,7 +227,7 @@ def main(a: Args) -> int:
     torch.use_deterministic_algorithms(True)
     specs = parse_data(a.data)
     cfg0 = pm.ModelConfig(hidden=a.hidden, layers=a.layers)
-    feats, acts, cidx, pads, texts, ftext, infos = load_data(specs, cfg0.horizon)
+    feats, acts, cidx, pads, texts, ftext, infos = load_data(specs, cfg0.horizon, a.joint_vel)
     sampler = Sampler(infos)
     probs = frame_probabilities([d["frames"] for d in infos], [d["weight"] for d in infos])
     wf = np.repeat(probs, [d["frames"] for d in infos])[:, None]    # stats of the training mix
