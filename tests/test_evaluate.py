@@ -49,9 +49,11 @@ def run_eval(url, out, **kw):
     return s
 
 
-def expert(url):
-    return subprocess.Popen([sys.executable, str(ROOT / "tools" / "expert.py"), "--lcm-url", url],
-                            stderr=subprocess.DEVNULL)
+def policy(url):
+    """The bundled base policy: stateless, its noise seeded per (layout, step, instruction), so a
+    restarted process continues every rollout exactly as before."""
+    return subprocess.Popen([sys.executable, str(ROOT / "tools" / "serve_policy.py"), "--lcm-url", url,
+                             "--checkpoint", str(ROOT / "ckpt" / "base" / "policy")], stderr=subprocess.DEVNULL)
 
 
 def wait_records(path, n, timeout_s=60):
@@ -66,7 +68,7 @@ def wait_records(path, n, timeout_s=60):
 def test_resume_and_failures_give_the_uninterrupted_summary(tmp_path):
     url = bus_url()
     with sim_daemon(url, "--envs", 2, sim_id="s1"), sim_daemon(url, "--envs", 2, sim_id="s2") as s2:
-        pol = expert(url)
+        pol = policy(url)
         try:
             reference = run_eval(url, tmp_path / "ref")
             assert reference["num_rollouts"] == 12
@@ -93,7 +95,7 @@ def test_resume_and_failures_give_the_uninterrupted_summary(tmp_path):
             pol.kill()
             pol.wait()
             time.sleep(1.5)
-            pol = expert(url)
+            pol = policy(url)
             t.join(120)
             assert result.get("s") == reference
         finally:

@@ -53,6 +53,9 @@ class Args:
     run_s: float = 0.0             # exit after this many seconds (0 = until killed)
 
 
+BATCH_ROWS = 8  # inference batch shape, fixed
+
+
 def row_seed(seed: int, o) -> int:
     """Seed of one observation's chunk: independent of batching, env and sim."""
     base = o.layout_seed if o.layout_seed >= 0 else o.episode_id
@@ -81,7 +84,18 @@ class LocalBackend:
         h, a = self.shape
         noise = self.torch.stack([self.torch.randn(1, h * a, generator=self.torch.Generator().manual_seed(s))
                                   for s in seeds]) * self.noise_scale
-        return self.model.sample(feats, tokens, n=1, noise=noise)[:, 0]
+        # always the same batch shape (padded groups of BATCH_ROWS): a row's result then does not
+        # depend on how many other envs happened to ask at the same time (GEMM kernels vary by shape)
+        out = []
+        for i in range(0, len(obs), BATCH_ROWS):
+            f, t, z = feats[i:i + BATCH_ROWS], tokens[i:i + BATCH_ROWS], noise[i:i + BATCH_ROWS]
+            pad = BATCH_ROWS - len(f)
+            if pad:
+                f = np.concatenate([f, np.repeat(f[:1], pad, 0)])
+                t = np.concatenate([t, np.repeat(t[:1], pad, 0)])
+                z = self.torch.cat([z, z[:1].repeat(pad, 1, 1)])
+            out.append(self.model.sample(f, t, n=1, noise=z)[:BATCH_ROWS - pad, 0])
+        return np.concatenate(out)
 
     def samples(self, o, instructions: list[str], n: int, seed: int) -> np.ndarray:
         """(L, n, horizon, dim): n chunks per instruction at observation o, one batched call."""
