@@ -23,14 +23,11 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tools"))
 sys.path.insert(0, str(ROOT))
+import waypoints  # noqa: E402
 import cli  # noqa: E402
 from policy import model as pm  # noqa: E402
 
-TASKS = ["open the middle drawer of the cabinet", "open the top drawer and put the bowl inside",
-         "push the plate to the front of the stove", "put the bowl on the plate",
-         "put the bowl on the stove", "put the bowl on top of the cabinet",
-         "put the cream cheese in the bowl", "put the wine bottle on the rack",
-         "put the wine bottle on top of the cabinet", "turn on the stove"]
+TASKS = list(waypoints.TASKS.values())  # the scene's instructions, by task index
 
 
 @dataclass
