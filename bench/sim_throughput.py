@@ -7,6 +7,8 @@
 2. daemon: `resteer-sim --envs 8 --threads T` driven over LCM by a zero-action client
    (chunks of 10, execute 5, episodes of 300 steps); control steps/s counted from
    the observations the client receives.
+Raw and daemon windows alternate (--rounds), because this VM's CPU speed drifts by 30 % within
+minutes; each round gives one ratio, the table shows the median and the range.
 3. memory: peak RSS (VmHWM) of daemons with 1 and 33 envs -> MB per env.
 Prints a markdown table (stdout); progress on stderr.
 """
@@ -32,8 +34,9 @@ SUBSTEPS = 25
 
 @dataclass
 class Args:
-    raw_steps: int = 40000      # mj_step calls per raw measurement
-    window_s: float = 15.0      # measurement window per daemon configuration, s
+    raw_steps: int = 40000      # mj_step calls of the first raw measurement (later ones last window_s)
+    window_s: float = 4.0       # length of each raw and each daemon measurement, s
+    rounds: int = 5             # raw/daemon alternations per thread count (the VM's speed drifts)
     envs: int = 8               # envs of the driven daemon
     mem_envs: int = 33          # envs of the large daemon in the memory measurement
 
@@ -49,44 +52,70 @@ def raw_rate(steps: int, procs: int) -> float:
     return total
 
 
-def drive(url: str, envs: int, threads: int, window_s: float) -> float:
-    proc = subprocess.Popen([str(SIM), "--lcm-url", url, "--envs", str(envs), "--threads",
-                             str(threads), "--sim-id", "bench"], stderr=subprocess.DEVNULL)
-    try:
-        bus = Bus(url)
-        sim = SimClient(bus, "bench")
-        sim.wait_info()
-        zeros = np.zeros((10, 7))
-        zeros[:, 6] = -1
-        counted = {"n": 0, "on": False}
-        seeds = iter(range(10**6))
+class Driver:
+    """A daemon with `envs` envs and a zero-action client that can pause (envs then wait idle)."""
 
-        def on_obs(ch, data):  # peek at the header only, like the policy process does
-            sim_id, env, _, _, over, _, queued = peek_observation(data)
-            if sim_id != "bench":
-                return
-            if counted["on"]:
-                counted["n"] += 1
-            if over:
-                sim.command(sim_command_t.RESET, env, episode_id=next(seeds), layout_seed=env,
-                            instruction=sim.info.task_instructions[3], step_limit=300, warmup_steps=10)
-            elif queued == 0:
-                sim.send_chunk(observation_t.decode(data), zeros, 5)
-        bus.lc.subscribe(OBS, on_obs).set_queue_capacity(10000)
+    def __init__(self, url: str, envs: int, threads: int):
+        self.proc = subprocess.Popen([str(SIM), "--lcm-url", url, "--envs", str(envs), "--threads",
+                                      str(threads), "--sim-id", "bench"], stderr=subprocess.DEVNULL)
+        self.bus = Bus(url)
+        self.sim = SimClient(self.bus, "bench")
+        self.sim.wait_info()
+        self.zeros = np.zeros((10, 7))
+        self.zeros[:, 6] = -1
+        self.seeds = iter(range(10**6))
+        self.on = False
+        self.count = 0
+        self.waiting: dict[int, bytes] = {}   # env -> observation it waits on while paused
+        self.bus.lc.subscribe(OBS, self.on_obs).set_queue_capacity(10000)
         for e in range(envs):
-            sim.command(sim_command_t.RESET, e, episode_id=next(seeds), layout_seed=e,
-                        instruction=sim.info.task_instructions[3], step_limit=300, warmup_steps=10)
-        t_end = time.time() + 2.0           # let it reach steady state
+            self.reset(e)
+
+    def reset(self, env: int) -> None:
+        self.sim.command(sim_command_t.RESET, env, episode_id=next(self.seeds), layout_seed=env,
+                         instruction=self.sim.info.task_instructions[3], step_limit=300, warmup_steps=10)
+
+    def on_obs(self, ch, data):  # peek at the header only, like the policy process does
+        sim_id, env, _, _, over, _, queued = peek_observation(data)
+        if sim_id != "bench":
+            return
+        if not self.on:
+            if over or queued == 0:
+                self.waiting[env] = data
+            return
+        self.count += 1
+        self.answer(env, data, over, queued)
+
+    def answer(self, env, data, over, queued):
+        if over:
+            self.reset(env)
+        elif queued == 0:
+            self.sim.send_chunk(observation_t.decode(data), self.zeros, 5)
+
+    def measure(self, window_s: float) -> float:
+        """Control steps/s over window_s (after 1 s to reach steady state), then pause."""
+        self.on = True
+        for env, data in sorted(self.waiting.items()):
+            _, _, _, _, over, _, queued = peek_observation(data)
+            self.answer(env, data, over, queued)
+        self.waiting.clear()
+        t_end = time.time() + 1.0
         while time.time() < t_end:
-            bus.handle(0.01)
-        counted["on"] = True
+            self.bus.handle(0.01)
+        self.count = 0
         t0 = time.time()
         while time.time() - t0 < window_s:
-            bus.handle(0.01)
-        return counted["n"] / (time.time() - t0)
-    finally:
-        proc.kill()
-        proc.wait()
+            self.bus.handle(0.01)
+        rate = self.count / (time.time() - t0)
+        self.on = False
+        t_end = time.time() + 0.3   # let in-flight steps finish before the raw baseline runs
+        while time.time() < t_end:
+            self.bus.handle(0.01)
+        return rate
+
+    def close(self):
+        self.proc.kill()
+        self.proc.wait()
 
 
 def peak_rss_mb(url: str, envs: int) -> float:
@@ -111,34 +140,50 @@ def peak_rss_mb(url: str, envs: int) -> float:
 
 
 def main(args: Args) -> dict:
-    print("measuring raw mj_step ...", file=sys.stderr)
-    raw1 = raw_rate(args.raw_steps, 1)
-    raw2 = raw_rate(args.raw_steps, 2)
-    res = {"raw_mj_step_per_s_1thread": raw1, "raw_mj_step_per_s_2threads": raw2}
+    res: dict = {"rounds": args.rounds}
     port = 7990
     rows = []
-    for threads, raw in [(1, raw1), (2, raw2)]:
-        print(f"driving the daemon: {args.envs} envs, {threads} thread(s) ...", file=sys.stderr)
-        rate = drive(f"udpm://239.255.76.67:{port + threads}?ttl=0", args.envs, threads, args.window_s)
-        ceiling = raw / SUBSTEPS
-        rows.append((threads, rate, ceiling, rate / ceiling))
-        res[f"daemon_steps_per_s_{threads}threads"] = rate
-        res[f"ratio_{threads}threads"] = rate / ceiling
+    for threads in (1, 2):
+        print(f"{args.envs} envs, {threads} thread(s): {args.rounds} rounds of raw mj_step "
+              f"({threads} process(es)) then the daemon, {args.window_s:.0f} s each ...", file=sys.stderr)
+        drv = Driver(f"udpm://239.255.76.67:{port + threads}?ttl=0", args.envs, threads)
+        raws, rates, ratios = [], [], []
+        steps = args.raw_steps
+        try:
+            for r in range(args.rounds):
+                raw = raw_rate(steps, threads)
+                steps = int(raw / threads * args.window_s)     # next raw run lasts ~window_s
+                rate = drv.measure(args.window_s)
+                raws.append(raw)
+                rates.append(rate)
+                ratios.append(rate / (raw / SUBSTEPS))
+                print(f"  round {r}: raw {raw:.0f}/s, daemon {rate:.0f} steps/s, "
+                      f"ratio {ratios[-1]:.2f}", file=sys.stderr)
+        finally:
+            drv.close()
+        med = float(np.median(ratios))
+        rows.append((threads, float(np.median(rates)), float(np.median(raws)) / SUBSTEPS, med,
+                     min(ratios), max(ratios)))
+        res[f"raw_mj_step_per_s_{threads}threads"] = raws
+        res[f"daemon_steps_per_s_{threads}threads"] = rates
+        res[f"ratio_{threads}threads"] = med
     print("measuring memory ...", file=sys.stderr)
     m1 = peak_rss_mb(f"udpm://239.255.76.67:{port + 5}?ttl=0", 1)
     mn = peak_rss_mb(f"udpm://239.255.76.67:{port + 6}?ttl=0", args.mem_envs)
     per_env = (mn - m1) / (args.mem_envs - 1)
     res.update(peak_rss_mb_1env=m1, peak_rss_mb_many=mn, mb_per_env=per_env)
 
-    print(f"raw mj_step: {raw1:.0f}/s on 1 thread, {raw2:.0f}/s on 2 (ceiling = raw / {SUBSTEPS})\n")
-    print(f"| threads | envs | daemon control steps/s | ceiling steps/s | ratio |")
-    print(f"|---|---|---|---|---|")
-    for t, rate, ceil, ratio in rows:
-        print(f"| {t} | {args.envs} | {rate:.0f} | {ceil:.0f} | {ratio:.2f} |")
+    print(f"ceiling = raw mj_step/s of the same model / {SUBSTEPS} substeps, measured in "
+          f"{args.rounds} rounds alternating with the daemon (ratio per round; median, min-max)\n")
+    print("| threads | envs | daemon control steps/s | ceiling steps/s | ratio (median) | min-max |")
+    print("|---|---|---|---|---|---|")
+    for t, rate, ceil, ratio, lo, hi in rows:
+        print(f"| {t} | {args.envs} | {rate:.0f} | {ceil:.0f} | {ratio:.2f} | {lo:.2f}-{hi:.2f} |")
     print(f"\npeak RSS: {m1:.1f} MB with 1 env, {mn:.1f} MB with {args.mem_envs} envs "
           f"-> {per_env:.2f} MB per env")
     return res
 
 
 if __name__ == "__main__":
-    main(Args())
+    from cli import run
+    run(main, Args, __doc__)

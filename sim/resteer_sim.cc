@@ -11,6 +11,7 @@
 // rejected input, RESTEER_SIM_INFO a 1 Hz heartbeat. Bad input never changes
 // an env: it gets one stderr line and a REJECTED_INPUT event.
 #include <getopt.h>
+#include <fcntl.h>
 #include <sys/select.h>
 #include <unistd.h>
 
@@ -62,7 +63,7 @@ static void usage(const char* prog) {
                "  --scene NAME        libero_goal        scene to load from --scene-dir\n"
                "  --scene-dir DIR     <exe>/../sim/scenes  where scene XML files live\n"
                "  --envs N            1                  environments in this process\n"
-               "  --threads N         1                  physics threads (incl. the main thread)\n"
+               "  --threads N         1                  physics threads (lock-step: plus the main thread for LCM)\n"
                "  --sim-id ID         sim-<host>-<pid>   id on the bus (observations, events, commands)\n"
                "  --realtime-hz HZ    0 (lock-step)      step on the wall clock; hold still when starved\n"
                "  --cameras LIST      (none)             comma list of cameras to publish (agentview,wrist)\n"
@@ -172,6 +173,7 @@ struct Env {
   int bad_qacc = 0;
   int64_t waiting_since_us = 0;
   bool render_due = false;  // an observation was published from the pool; render its frames
+  bool scheduled = false;   // in the lock-step line (guarded by its env mutex)
 };
 
 class Daemon {
@@ -210,6 +212,7 @@ class Daemon {
       e.success_now.assign(scene_.tasks.size(), 0);
     }
     pool_.reset(new Pool(o_.threads));
+    env_mu_ = std::vector<std::mutex>(envs_.size());
     auto sub = [&](const char* ch, void (Daemon::*h)(const lcm::ReceiveBuffer*, const std::string&)) {
       lcm_.subscribe(ch, h, this)->setQueueCapacity(10000);
     };
@@ -223,8 +226,104 @@ class Daemon {
   }
 
   int run() {
+    main_tid_ = std::this_thread::get_id();
+    return o_.realtime_hz > 0 ? run_realtime() : run_lockstep();
+  }
+
+  // Lock-step: every worker thread takes any env that has work (warm-up or queued actions),
+  // steps it, publishes its observation and puts it back at the end of the line while it has
+  // work, so no thread waits for a slow env or for the bus. The main thread only handles LCM
+  // (and renders). Each env is stepped by one thread at a time under its mutex, so its
+  // trajectory does not depend on scheduling.
+  int run_lockstep() {
     const int64_t info_period_us = int64_t(1e6 / std::max(o_.info_hz, 1e-3));
-    const int64_t tick_us = o_.realtime_hz > 0 ? int64_t(1e6 / o_.realtime_hz) : 0;
+    if (pipe(wake_fd_) != 0) return fail("cannot create the wake-up pipe");
+    fcntl(wake_fd_[1], F_SETFL, O_NONBLOCK);
+    std::vector<std::thread> workers;
+    for (int i = 0; i < o_.threads; i++) workers.emplace_back([this] { work(); });
+    int64_t next_info = 0;
+    while (!shutdown_) {
+      int64_t t = now_us();
+      if (t >= next_info) {
+        publish_info();
+        next_info = t + info_period_us;
+      }
+      republish_waiting();
+      wait_bus(std::min(next_info, next_republish_) - now_us() + 1);
+      while (!shutdown_ && lcm_.handleTimeout(0) > 0) {
+      }
+      render_pending();
+    }
+    {
+      std::lock_guard<std::mutex> l(ready_m_);
+      stop_workers_ = true;
+    }
+    ready_cv_.notify_all();
+    for (auto& w : workers) w.join();
+    publish_info();
+    return 0;
+  }
+
+  static bool has_work(const Env& e) {
+    return e.status == sim_info_t::ENV_WARMUP || (e.status == sim_info_t::ENV_RUNNING && !e.queue.empty());
+  }
+  // Puts an env in line if it has work and is not in line already. Caller holds env_mu_[e.id].
+  void kick(Env& e) {
+    if (o_.realtime_hz > 0 || e.scheduled || e.render_due || !has_work(e)) return;
+    e.scheduled = true;
+    {
+      std::lock_guard<std::mutex> l(ready_m_);
+      ready_.push_back(e.id);
+    }
+    ready_cv_.notify_one();
+  }
+  void work() {
+    for (;;) {
+      int id;
+      {
+        std::unique_lock<std::mutex> l(ready_m_);
+        ready_cv_.wait(l, [this] { return stop_workers_ || !ready_.empty(); });
+        if (stop_workers_) return;
+        id = ready_.front();
+        ready_.pop_front();
+      }
+      Env& e = envs_[id];
+      std::lock_guard<std::mutex> g(env_mu_[id]);
+      e.scheduled = false;
+      if (!has_work(e)) continue;
+      step_env(e);
+      after_step(e);
+      if (e.render_due) {  // frames of this step first (main thread's GL context), then on
+        {
+          std::lock_guard<std::mutex> l(ready_m_);
+          render_.push_back(id);
+        }
+        char b = 1;
+        if (write(wake_fd_[1], &b, 1) < 0) {  // pipe full: the main thread is awake anyway
+        }
+        continue;
+      }
+      kick(e);
+    }
+  }
+  void render_pending() {
+    std::vector<int> ids;
+    {
+      std::lock_guard<std::mutex> l(ready_m_);
+      ids.assign(render_.begin(), render_.end());
+      render_.clear();
+    }
+    for (int id : ids) {
+      std::lock_guard<std::mutex> g(env_mu_[id]);
+      envs_[id].render_due = false;
+      publish_images(envs_[id]);
+      kick(envs_[id]);
+    }
+  }
+
+  int run_realtime() {
+    const int64_t info_period_us = int64_t(1e6 / std::max(o_.info_hz, 1e-3));
+    const int64_t tick_us = int64_t(1e6 / o_.realtime_hz);
     int64_t next_info = 0, next_tick = now_us();
     std::vector<int> ready;
     while (!shutdown_) {
@@ -237,34 +336,24 @@ class Daemon {
       }
       if (shutdown_) break;
       ready.clear();
-      if (tick_us > 0) {  // real-time: every active env steps on each tick
-        if (now_us() < next_tick) {
-          wait_bus(std::min(next_tick, next_info) - now_us());
-          continue;
-        }
-        next_tick = std::max(next_tick + tick_us, now_us() - tick_us);
-        for (auto& e : envs_)
-          if (e.status == sim_info_t::ENV_WARMUP || e.status == sim_info_t::ENV_RUNNING) ready.push_back(e.id);
-      } else {
-        for (auto& e : envs_)
-          if (e.status == sim_info_t::ENV_WARMUP || (e.status == sim_info_t::ENV_RUNNING && !e.queue.empty()))
-            ready.push_back(e.id);
-        republish_waiting();
-        if (ready.empty()) {
-          wait_bus(std::min(next_info, next_republish_ - 1) - now_us() + 1);
-          continue;
-        }
+      // real-time: every active env steps on each tick
+      if (now_us() < next_tick) {
+        wait_bus(std::min(next_tick, next_info) - now_us());
+        continue;
       }
+      next_tick = std::max(next_tick + tick_us, now_us() - tick_us);
+      for (auto& e : envs_)
+        if (e.status == sim_info_t::ENV_WARMUP || e.status == sim_info_t::ENV_RUNNING) ready.push_back(e.id);
       // physics and the per-env protocol (observation building, encoding, publishing: LCM's
       // publish is thread-safe) run on the pool; only rendering (one GL context) stays here
-      in_pool_ = true;
       pool_->run(int(ready.size()), [&](int k) {
+        std::lock_guard<std::mutex> g(env_mu_[ready[k]]);
         step_env(envs_[ready[k]]);
         after_step(envs_[ready[k]]);
       });
-      in_pool_ = false;
       for (int id : ready)
         if (envs_[id].render_due) {
+          std::lock_guard<std::mutex> g(env_mu_[id]);
           envs_[id].render_due = false;
           publish_images(envs_[id]);
         }
@@ -322,8 +411,15 @@ class Daemon {
     fd_set fds;
     FD_ZERO(&fds);
     FD_SET(fd, &fds);
+    if (wake_fd_[0] >= 0) FD_SET(wake_fd_[0], &fds);
     timeval tv{long(timeout_us / 1000000), long(timeout_us % 1000000)};
-    if (select(fd + 1, &fds, nullptr, nullptr, &tv) > 0) lcm_.handle();
+    if (select(std::max(fd, wake_fd_[0]) + 1, &fds, nullptr, nullptr, &tv) <= 0) return;
+    if (wake_fd_[0] >= 0 && FD_ISSET(wake_fd_[0], &fds)) {
+      char buf[256];
+      if (read(wake_fd_[0], buf, sizeof buf) < 0) {
+      }
+    }
+    if (FD_ISSET(fd, &fds)) lcm_.handle();
   }
 
   // ---------------------------------------------------------------- physics (worker threads)
@@ -402,11 +498,13 @@ class Daemon {
     if (t < next_republish_) return;
     const int64_t period_us = int64_t(o_.republish_s * 1e6);
     next_republish_ = t + period_us / 4;
-    for (auto& e : envs_)
+    for (auto& e : envs_) {
+      std::lock_guard<std::mutex> g(env_mu_[e.id]);
       if (e.status == sim_info_t::ENV_RUNNING && e.queue.empty() && t - e.waiting_since_us >= period_us) {
         publish_obs(e, false, false);
         e.waiting_since_us = t;
       }
+    }
   }
 
   void start_running(Env& e, int8_t type, const std::string& msg) {
@@ -534,7 +632,7 @@ class Daemon {
     lcm_.publish("RESTEER_OBS", &o);
     if (!fresh) return;
     steps_total_++;
-    if (in_pool_)
+    if (std::this_thread::get_id() != main_tid_)  // GL context lives on the main thread
       e.render_due = renderer_.ready;
     else
       publish_images(e);
@@ -645,6 +743,7 @@ class Daemon {
       if (c.env_id != -1 && !env_ok(ch, c.env_id, req)) return;
       for (auto& e : envs_)
         if (c.env_id == -1 || e.id == c.env_id) {
+          std::lock_guard<std::mutex> g(env_mu_[e.id]);
           end_episode(e, event_t::END_CLOSED);
           e.status = sim_info_t::ENV_IDLE;
           event(e, event_t::CLOSED, "closed", req);
@@ -656,6 +755,9 @@ class Daemon {
       return;
     }
     if (!env_ok(ch, c.env_id, req)) return;
+    Env& e = envs_[c.env_id];
+    std::lock_guard<std::mutex> g(env_mu_[e.id]);
+    Kick kick_after{this, e};  // a reset env has warm-up work: put it in line when done
     if (!c.scene.empty() && c.scene != scene_.name) {
       reject(ch, c.env_id, req, "unknown scene '" + c.scene + "' (this sim runs " + scene_.name + ")");
       return;
@@ -667,7 +769,6 @@ class Daemon {
       reject(ch, c.env_id, req, "step_limit must be > 0, got " + std::to_string(c.step_limit));
       return;
     }
-    Env& e = envs_[c.env_id];
     if (c.command == sim_command_t::RESET) {
       if (c.warmup_steps < 0 || c.warmup_steps > kMaxWarmupSteps) {
         reject(ch, c.env_id, req, "warmup_steps must be in [0, 1000], got " + std::to_string(c.warmup_steps));
@@ -756,6 +857,8 @@ class Daemon {
     if (a.sim_id != o_.sim_id) return;  // for another sim
     if (!env_ok(ch, a.env_id, -1)) return;
     Env& e = envs_[a.env_id];
+    std::lock_guard<std::mutex> g(env_mu_[e.id]);
+    Kick kick_after{this, e};
     std::string bad;
     if (a.action_space != resteer::action_chunk_t::EEF_DELTA)
       bad = "action_space " + std::to_string(a.action_space) + " is not EEF_DELTA (0), the space of scene " + scene_.name;
@@ -808,6 +911,7 @@ class Daemon {
     }
     for (auto& e : envs_) {
       if (in.env_id != -1 && e.id != in.env_id) continue;
+      std::lock_guard<std::mutex> g(env_mu_[e.id]);
       if (in.episode_id != -1 && in.episode_id != e.episode) {
         if (in.env_id != -1) reject(ch, e.id, -1, "episode " + std::to_string(in.episode_id) + " is not running");
         continue;
@@ -861,6 +965,7 @@ class Daemon {
     s.nmocap = m_->nmocap;
     s.n_envs = int(envs_.size());
     for (auto& e : envs_) {
+      std::lock_guard<std::mutex> g(env_mu_[e.id]);
       s.env_status.push_back(e.status);
       s.env_episode_id.push_back(e.episode);
       s.env_step.push_back(e.step);
@@ -870,6 +975,11 @@ class Daemon {
     lcm_.publish("RESTEER_SIM_INFO", &s);
   }
 
+  struct Kick {  // on leaving a handler (env mutex still held): line the env up if it has work
+    Daemon* d;
+    Env& e;
+    ~Kick() { d->kick(e); }
+  };
   Options o_;
   lcm::LCM& lcm_;
   mjModel* m_ = nullptr;
@@ -882,7 +992,13 @@ class Daemon {
   bool shutdown_ = false;
   std::atomic<int64_t> steps_total_{0};
   int64_t rejected_ = 0, stale_ = 0, next_republish_ = 0;
-  bool in_pool_ = false;  // after_step runs on pool threads: defer rendering to the main thread
+  std::thread::id main_tid_;
+  std::vector<std::mutex> env_mu_;  // one per env: a worker stepping it, or a handler changing it
+  std::mutex ready_m_;              // guards ready_, render_, stop_workers_
+  std::condition_variable ready_cv_;
+  std::deque<int> ready_, render_;  // envs in line for a step / for their frames
+  bool stop_workers_ = false;
+  int wake_fd_[2] = {-1, -1};       // workers wake the main thread to render
 };
 
 int main(int argc, char** argv) {
