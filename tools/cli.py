@@ -1,4 +1,5 @@
-"""Command lines from argument dataclasses: one flag per field, help from its comment.
+"""Command lines from argument dataclasses: one flag per field, help from its comment
+(a field with metadata {"nargs": ...} is a positional argument instead).
 
     from cli import run
     run(main, Args, __doc__)      # under `if __name__ == "__main__":`
@@ -30,6 +31,9 @@ def parse(cls, doc: str, argv=None):
     for f in dataclasses.fields(cls):
         flag = "--" + f.name.replace("_", "-")
         h = help_of.get(f.name, "") + f" (default: {f.default!r})"
+        if "nargs" in f.metadata:  # a positional argument: field(default=..., metadata={"nargs": "?"})
+            p.add_argument(f.name, nargs=f.metadata["nargs"], default=f.default, help=h)
+            continue
         if isinstance(f.default, bool):
             p.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default, help=h)
         else:
