@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tools"))
@@ -90,6 +91,25 @@ def test_resume_identical(data, trained, tmp_path, capsys):
     assert (out / "loss.png").read_bytes()[:4] == b"\x89PNG"
     with pytest.raises(train_bc.cli.UserError, match="another configuration"):
         train_bc.main(args(d, out, lr=1e-3))
+
+
+def test_fine_tune_from_checkpoint(data, trained, tmp_path):
+    """--init starts from the given policy: its normalization is kept, its weights are the start,
+    the run records which checkpoint it started from, and a mismatching size is refused."""
+    d = data[0]
+    out = tmp_path / "ft"
+    base = pm.load(str(trained / "policy"))
+    assert train_bc.main(args(d, out, init=str(trained / "policy"), steps=3, lr=1e-5, warmup=1,
+                              data=f"{d / 'b.rsd.zst'}:1")) == 0
+    ft = pm.load(str(out / "policy"))
+    assert torch.equal(ft.obs_mean, base.obs_mean) and torch.equal(ft.act_std, base.act_std)
+    assert ft.vocab == base.vocab
+    assert ft.info["init"]["sha256"] and ft.info["init"]["path"] == str(trained / "policy")
+    wb, wf = base.state_dict(), ft.state_dict()
+    diffs = [float((wb[k] - wf[k]).abs().max()) for k in wb]
+    assert 0 < max(diffs) < 1e-2              # a small step away from the start, not a fresh init
+    with pytest.raises(train_bc.cli.UserError, match="do not match"):
+        train_bc.main(args(d, tmp_path / "ft2", init=str(trained / "policy"), hidden=32))
 
 
 def test_sample_shape_and_determinism(trained):

@@ -1,6 +1,8 @@
 """Behaviour cloning of the flow-matching chunk policy (policy/model.py) on dataset files.
 
-    .venv/bin/python tools/train_bc.py --data runs/demos.rsd.zst:1,runs/steergen.rsd.zst:3 --out ckpt/base
+    .venv/bin/python tools/train_bc.py --data data/demos.rsd.zst --out ckpt/base
+    .venv/bin/python tools/train_bc.py --data data/demos.rsd.zst:1,runs/steergen.rsd.zst:3 \
+        --init ckpt/base/policy --steps 8000 --out ckpt/steergen           # fine-tune
 
 Co-training: --data is PATH[:WEIGHT],... (weight 1 if omitted). Every training example is an
 i.i.d. draw in which frame f of dataset i has probability w_i / sum_j (w_j N_j) (N_j = frames of
@@ -14,6 +16,9 @@ a numpy Generator(seed) for frames, noise and flow times, fixed torch threads.
 AdamW moments, RNG state, loss history; npz + json, atomic) every --ckpt-every steps and at the
 end, DIR/loss.csv and DIR/loss.png. Re-running the same command resumes from the newest state
 and ends with weights identical to an uninterrupted run; a different configuration is refused.
+--init CKPT fine-tunes: the run starts from that policy's weights and keeps its vocabulary and
+observation/action normalization (so step 0 is exactly that policy); the checkpoint's path and
+weight hash are recorded in the new policy's config ("init").
 stdout: one JSON summary line; stderr: progress and diagnostics.
 """
 from __future__ import annotations
@@ -64,6 +69,7 @@ class Args:
     layers: int = 3             # velocity MLP hidden layers
     joint_vel: bool = False     # also observe the arm joint velocities (tried: lower loss but worse closed loop, 0.41 vs 0.56)
     act_norm: bool = True       # normalise each action dimension to zero mean / unit std
+    init: str = ""              # fine-tune: start from this policy checkpoint (its weights, vocabulary, normalization, size)
     seed: int = 0               # seed of the init, frame order, noise and flow times
     threads: int = 1            # torch threads (part of the result: fixed for determinism)
     ckpt_every: int = 1000      # steps between resumable checkpoints
@@ -184,7 +190,7 @@ def plot(path: str, losses: np.ndarray) -> None:
     lcmlog.write_atomic(path, png.encode(img))
 
 
-def save_state(out, step, a, pol, ema, opt, rng, losses, wall, infos) -> None:
+def save_state(out, step, a, pol, ema, opt, rng, losses, wall, infos, init_info=None) -> None:
     arr = {}
     for i, (k, p) in enumerate(pol.named_parameters()):
         st = opt.state.get(p, {})
@@ -198,12 +204,13 @@ def save_state(out, step, a, pol, ema, opt, rng, losses, wall, infos) -> None:
     cfg = {"format": STATE_FORMAT, "format_version": STATE_VERSION, "step": step,
            "train": {k: v for k, v in asdict(a).items() if k not in RUNTIME},
            "datasets": infos, "rng": rng.bit_generator.state, "adam_step": adam_step,
-           "wall_s": wall}
+           "wall_s": wall, "init": init_info}
     pm.save_dir(os.path.join(out, f"state-{step:08d}"), {"state.npz": buf.getvalue()}, cfg)
     for d in sorted(Path(out).glob("state-*"))[:-1]:         # keep the newest only
         shutil.rmtree(d, ignore_errors=True)
     pol_ema = pm.FlowPolicy(pol.cfg, pol.vocab, pol.instructions, pol.obs_mean, pol.obs_std,
-                            {"train": cfg["train"], "datasets": infos, "step": step},
+                            {"train": cfg["train"], "datasets": infos, "step": step,
+                             **({"init": init_info} if init_info else {})},
                             pol.act_mean, pol.act_std)
     pol_ema.load_state_dict(ema)
     pol_ema.save(os.path.join(out, "policy"))
@@ -240,7 +247,28 @@ def main(a: Args) -> int:
     else:
         amean, astd = np.zeros(acts.shape[1]), np.ones(acts.shape[1])
     torch.manual_seed(a.seed)
-    pol = pm.FlowPolicy(cfg0, pm.build_vocab(texts), texts, mean, std, None, amean, astd)
+    init_info = None
+    if a.init:      # fine-tune: the start policy's weights AND normalization, so step 0 is that policy
+        try:
+            base = pm.load(a.init)
+            with open(os.path.join(a.init, pm.WEIGHTS), "rb") as f:
+                init_info = {"path": a.init, "sha256": hashlib.sha256(f.read()).hexdigest(),
+                             "step": base.info.get("step")}
+        except (OSError, pm.CheckpointError) as e:
+            raise cli.UserError(f"--init: {e}") from None
+        if base.cfg.obs_dim != feats.shape[1] or (base.cfg.hidden, base.cfg.layers) != (a.hidden, a.layers):
+            raise cli.UserError(f"--init {a.init}: obs_dim {base.cfg.obs_dim}, hidden {base.cfg.hidden}, "
+                                f"layers {base.cfg.layers} do not match this run ({feats.shape[1]}, "
+                                f"{a.hidden}, {a.layers})")
+        try:
+            base.tokenize(texts)
+        except pm.UnknownInstruction as e:
+            raise cli.UserError(f"--init {a.init}: {e}") from None
+        pol = pm.FlowPolicy(base.cfg, base.vocab, texts, base.obs_mean, base.obs_std, None,
+                            base.act_mean, base.act_std)
+        pol.load_state_dict(base.state_dict())
+    else:
+        pol = pm.FlowPolicy(cfg0, pm.build_vocab(texts), texts, mean, std, None, amean, astd)
     tokens = torch.from_numpy(pol.tokenize(texts))
     obs_n = pol.normalize(feats)
     opt = torch.optim.AdamW(pol.parameters(), lr=a.lr, weight_decay=a.weight_decay, foreach=False)
@@ -257,6 +285,7 @@ def main(a: Args) -> int:
                       if train.get(k) != scfg["train"].get(k))
         same = [{k: v for k, v in d.items() if k != "path"} for d in scfg["datasets"]] == \
             [{k: v for k, v in d.items() if k != "path"} for d in infos]
+        same = same and (scfg.get("init") or {}).get("sha256") == (init_info or {}).get("sha256")
         if diff or not same:
             raise cli.UserError(f"{a.out} holds a run with another configuration "
                                 f"({', '.join(diff) or 'datasets'} differ); use a new --out")
@@ -311,7 +340,7 @@ def main(a: Args) -> int:
                       end="", file=sys.stderr, flush=True)
             if step % a.ckpt_every == 0 or step == end or stop[0]:
                 save_state(a.out, step, a, pol, ema, opt, rng, losses,
-                           wall + time.time() - t0, infos)
+                           wall + time.time() - t0, infos, init_info)
     finally:
         if old_handler is not None:
             signal.signal(signal.SIGINT, old_handler)
