@@ -1,0 +1,114 @@
+"""Steerability of several policy checkpoints side by side (quick protocol): the README's main job.
+
+    make demo     # = .venv/bin/python tools/compare_policies.py (bundled base vs ReSteer checkpoints)
+    .venv/bin/python tools/compare_policies.py --checkpoints ckpt/base/policy,ckpt/resteer/policy \\
+        --labels base,ReSteer --out runs/demo > comparison.md
+
+Starts a private sim daemon (or uses the sims on --lcm-url), then for each checkpoint starts
+tools/serve_policy.py on the same bus, runs tools/evaluate.py (--quick by default: k in {0, 20,
+40, 60, 80} x all source/target pairs, 500 rollouts) into <out>/<label>/ and stops the policy.
+Each evaluation resumes where it stopped (its rollouts.jsonl), so an interrupted demo continues.
+stdout: the comparison table (tools/steer_scores.py compare: scores, standard errors,
+differences to the first checkpoint). Figures: <out>/<label>/heatmap_*.png, curve, grid.
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tools"))
+import evaluate  # noqa: E402
+import lcmlog  # noqa: E402
+import steer_scores  # noqa: E402
+from cli import UserError  # noqa: E402
+
+SIM = ROOT / "build" / "resteer-sim"
+
+
+@dataclass
+class Args:
+    checkpoints: str = "ckpt/base/policy,ckpt/resteer/policy"   # comma list of policy checkpoints
+    labels: str = "base,ReSteer"   # one label per checkpoint (output sub-directories, table columns)
+    out: str = "runs/demo"         # output directory
+    quick: bool = True             # quick grid (else the full protocol, ~20,000 rollouts per checkpoint)
+    noise_scale: float = -1.0      # policy sampling noise scale (-1: serve_policy.py's default)
+    envs: int = 8                  # envs of the private sim daemon
+    threads: int = 2               # physics threads of the private sim daemon
+    lcm_url: str = ""              # use the sims on this bus ("" = start a private daemon)
+    seed: int = 0                  # evaluation seed (layouts)
+    sources: str = "all"           # source tasks to evaluate (comma list of indices, or all)
+    targets: str = "all"           # target tasks to evaluate (comma list of indices, or all)
+
+
+def wait_policy(proc: subprocess.Popen, log: Path, timeout_s: float = 60.0) -> None:
+    """Until the policy process says it is serving (or dies)."""
+    t_end = time.time() + timeout_s
+    while time.time() < t_end:
+        if proc.poll() is not None:
+            tail = log.read_text().strip().splitlines()[-1:] if log.exists() else []
+            raise UserError(f"the policy process exited ({proc.returncode}): {' '.join(tail)}")
+        if log.exists() and "serving" in log.read_text():
+            return
+        time.sleep(0.2)
+    raise UserError(f"the policy process did not start within {timeout_s:.0f} s (see {log})")
+
+
+def main(args: Args) -> int:
+    ckpts = [c for c in args.checkpoints.split(",") if c]
+    labels = [x for x in args.labels.split(",") if x]
+    if len(ckpts) != len(labels) or not ckpts:
+        raise UserError(f"--checkpoints ({len(ckpts)}) and --labels ({len(labels)}) must pair up")
+    for c in ckpts:
+        if not (Path(c) / "config.json").exists():
+            raise UserError(f"no policy checkpoint at {c} (config.json missing)")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    url, sim = args.lcm_url, None
+    if not url:   # a private multicast port, never routed off the host (ttl=0)
+        url = f"udpm://239.255.76.67:{7000 + os.getpid() % 900}?ttl=0"
+        sim = subprocess.Popen([str(SIM), "--lcm-url", url, "--envs", str(args.envs), "--threads",
+                                str(args.threads), "--sim-id", "demo"], stderr=subprocess.DEVNULL)
+    summaries = []
+    try:
+        for ckpt, label in zip(ckpts, labels):
+            d = out / label
+            d.mkdir(parents=True, exist_ok=True)
+            log = d / "policy.log"
+            cmd = [sys.executable, str(ROOT / "tools" / "serve_policy.py"), "--checkpoint", ckpt,
+                   "--lcm-url", url]
+            if args.noise_scale >= 0:
+                cmd += ["--noise-scale", str(args.noise_scale)]
+            with open(log, "w") as lf:
+                pol = subprocess.Popen(cmd, stderr=lf, stdout=subprocess.DEVNULL)
+            try:
+                wait_policy(pol, log)
+                print(f"compare: evaluating {label} ({ckpt})", file=sys.stderr)
+                with contextlib.redirect_stdout(sys.stderr):   # stdout: only the comparison
+                    evaluate.main(evaluate.Args(out=str(d), quick=args.quick, lcm_url=url, seed=args.seed,
+                                                sims="demo" if sim else "", sources=args.sources,
+                                                targets=args.targets))
+            finally:
+                pol.terminate()
+                pol.wait()
+            summaries.append(json.loads((d / "summary.json").read_text()))
+    finally:
+        if sim:
+            sim.terminate()
+            sim.wait()
+    table = steer_scores.compare(summaries, labels)
+    lcmlog.write_atomic(str(out / "comparison.md"), (table + "\n").encode())
+    print(table)
+    print(f"compare: figures in {', '.join(str(out / x) for x in labels)}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    from cli import run
+    run(main, Args, __doc__)
