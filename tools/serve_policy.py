@@ -49,7 +49,7 @@ class Args:
     seed: int = 0                  # sampling seed
     policy_id: str = "policy"      # our id in events and sample replies
     threads: int = 1               # torch threads
-    noise_scale: float = 1.0       # scale of the flow's initial noise (< 1 = closer to the mode)
+    noise_scale: float = 0.5       # scale of the flow's initial noise for rollout chunks (< 1 = closer to the mode; 0.5 measured best, docs/performance.md); sample replies (CMI) always use 1
     run_s: float = 0.0             # exit after this many seconds (0 = until killed)
 
 
