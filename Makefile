@@ -26,7 +26,7 @@ endif
 # netns wrapper: private loopback with a multicast route, so udpm traffic never leaves the host
 NETNS := unshare --net sh -c 'ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec "$$@"' sh
 
-.PHONY: all deps test demo bench clean
+.PHONY: all deps test demo bench resteer resteer-full clean
 all: $(SIM) $(BUILD)/.pyready
 
 deps: $(BUILD)/.apt $(VENV)/.ready
@@ -80,6 +80,13 @@ demo: all
 
 bench: all
 	$(NETNS) $(PY) bench/sim_throughput.py
+
+# the whole ReSteer loop from scratch (tools/resteer_loop.py): quick preset (<= 20 min), paper-scale preset
+resteer: all
+	$(NETNS) $(PY) tools/resteer_loop.py --preset quick
+
+resteer-full: all
+	$(NETNS) $(PY) tools/resteer_loop.py --preset full --write-docs
 
 clean:
 	rm -rf $(BUILD)

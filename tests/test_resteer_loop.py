@@ -1,0 +1,75 @@
+"""The whole ReSteer loop (tools/resteer_loop.py), smoke preset, end to end through real processes; a rerun skips all."""
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tools"))
+import dataset  # noqa: E402
+import resteer_loop  # noqa: E402
+from cli import UserError  # noqa: E402
+
+STAGES = ["demos", "base", "eval_base", "cmi_base", "steergen", "ft_steergen", "eval_steergen", "cmi_steergen",
+          "srbc", "eval_srbc", "cmi_srbc", "cast_data", "ft_cast", "eval_cast", "cmi_cast"]
+
+
+def test_smoke_loop_end_to_end_then_rerun_skips_everything(tmp_path, capsys):
+    out = tmp_path / "loop"
+    args = resteer_loop.Args(preset="smoke", out=str(out))
+    assert resteer_loop.main(args) == 0
+    cap = capsys.readouterr()
+    md = (out / "results.md").read_text()
+    assert cap.out.strip() == md.strip()
+    assert all(f"resteer: {s}: running" in cap.err for s in STAGES)
+    stages = json.loads((out / "stages.json").read_text())
+    assert list(stages) == STAGES and all(v["done"] and v["last_run"] == "ran" for v in stages.values())
+    for p in ["demos.rsd.zst", "states.lcmlog", "base/policy/config.json", "steergen/steergen.rsd.zst",
+              "ft_steergen/policy/config.json", "srbc/round-00/round.json", "srbc/round-00/ckpt/policy/config.json",
+              "cast.rsd.zst", "ft_cast/policy/config.json", "config.json", "cmi_vs_steerability.png", "curves.png"]:
+        assert (out / p).exists(), p
+    for lb in ("base", "steergen", "srbc", "cast"):
+        for p in ("summary.json", "heatmap_grid.png", "score_by_switch_step.png"):
+            assert (out / f"eval_{lb}" / p).exists(), (lb, p)
+        assert (out / f"cmi_{lb}" / "cmi_summary.json").exists()
+    # the four rows, with the evaluations' and CMI scorer's numbers
+    for lb, name in [("base", "base"), ("steergen", "+SteerGen"), ("srbc", "+SteerGen+SRBC"), ("cast", "CAST-style")]:
+        s = json.loads((out / f"eval_{lb}" / "summary.json").read_text())
+        c = json.loads((out / f"cmi_{lb}" / "cmi_summary.json").read_text())["overall"]["cmi_normalized"]
+        row = [x for x in md.splitlines() if x.startswith(f"| {name} | ") and " ± " in x]   # the main table
+        assert len(row) == 1 and f"{s['steerability_score']:.3f} ± " in row[0] and f"| {c:.3f} |" in row[0]
+        assert s["num_rollouts"] == 16                      # 2 sources x 2 targets x k in {0, 10} x 2 repeats
+    assert "H2: Pearson r" in md and "| **total** |" in md and "--preset smoke" in md
+    # the chain of checkpoints: base -> SteerGen -> SRBC; base -> CAST-style; co-training weights
+    info = lambda p: json.loads((out / p / "config.json").read_text())["info"]  # noqa: E731
+    assert info("ft_steergen/policy")["init"]["path"] == str(out / "base" / "policy")
+    assert info("srbc/round-00/ckpt/policy")["init"]["path"] == str(out / "ft_steergen" / "policy")
+    assert [d["weight"] for d in info("srbc/round-00/ckpt/policy")["datasets"]] == [1.0, 3.0, 15.0]
+    assert [d["weight"] for d in info("ft_cast/policy")["datasets"]] == [1.0, 3.0]
+    # CAST-style: every selected bridge cut to its first 5 frames, per-episode arrays consistent
+    sg, _ = dataset.load(str(out / "steergen" / "steergen.rsd.zst"))
+    ca, meta = dataset.load(str(out / "cast.rsd.zst"))
+    assert len(ca["episode_id"]) == len(sg["episode_id"]) >= 2 and meta["cast"]["snippet_frames"] == 5
+    assert (ca["episode_frame_count"] == np.minimum(sg["episode_frame_count"], 5)).all()
+    assert (ca["episode_frame_start"] == np.r_[0, np.cumsum(ca["episode_frame_count"])[:-1]]).all()
+    for e in range(len(ca["episode_id"])):
+        s, t, n = sg["episode_frame_start"][e], ca["episode_frame_start"][e], ca["episode_frame_count"][e]
+        assert np.array_equal(ca["action"][t:t + n], sg["action"][s:s + n]) and (ca["episode"][t:t + n] == e).all()
+        assert np.array_equal(ca["final_eef_pos"][e], sg["eef_pos"][s + n]) 
+        d = ca["dist_to_go_m"][t:t + n]                  # path left to the new end: >= 0, shrinking
+        assert (d >= 0).all() and (np.diff(d) <= 1e-6).all()
+    # a rerun: every stage skipped, nothing changes, the identical report
+    before = (out / "stages.json").read_text()
+    assert resteer_loop.main(args) == 0
+    cap = capsys.readouterr()
+    assert "running" not in cap.err and all(f"resteer: {s}: complete, skipped" in cap.err for s in STAGES)
+    st2 = json.loads((out / "stages.json").read_text())
+    assert all(v["last_run"] == "skipped" for v in st2.values())
+    assert {k: v["wall_s"] for k, v in st2.items()} == {k: v["wall_s"] for k, v in json.loads(before).items()}
+    assert (out / "results.md").read_text() == md
+    with pytest.raises(UserError, match="another configuration"):
+        resteer_loop.main(resteer_loop.Args(preset="smoke", out=str(out), base_steps=1000))
+    with pytest.raises(UserError, match="preset"):
+        resteer_loop.main(resteer_loop.Args(preset="huge", out=str(tmp_path / "x")))

@@ -1,0 +1,418 @@
+"""The whole ReSteer loop from scratch: demos -> base -> eval -> CMI -> SteerGen -> fine-tune -> eval -> SRBC -> eval.
+
+    make resteer           # = the quick preset inside the netns wrapper (<= 20 min here)
+    .venv/bin/python tools/resteer_loop.py --preset smoke --out runs/resteer_smoke     # ~2 min, for the test
+    .venv/bin/python tools/resteer_loop.py --preset full --write-docs                  # paper scale, docs/results.md
+
+Orchestration only: every stage calls an existing tool in-process (collect_demos, log_to_dataset,
+train_bc, evaluate, cmi, steergen, srbc), with a private sim daemon on a private udpm URL (ttl=0)
+and tools/serve_policy.py started per evaluation. Stages, all outputs under --out:
+demos (demos/, demos.rsd.zst) · base (base/policy) · eval_base · cmi_base (states.lcmlog = the first
+--states-per-task demo episodes of each task concatenated; the same log scores every checkpoint) ·
+steergen (step-matched bridges at steps 0:50:--sg-stride with --follow-target, selected by the base's
+low-CMI tuples) · ft_steergen (--init base, demos:1,steergen:3) · eval/cmi · srbc (tools/srbc.py on
+eval_steergen, pair band, init and collect = the SteerGen policy, demos:1,steergen:3 + SRBC at 15;
+the smoke preset collects with the scripted expert instead, --srbc-policy) ·
+eval/cmi · cast (CAST-style: the selected bridges cut to their first --snippet-frames frames, fine-tuned
+from base on demos:1,cast:3) · eval/cmi · with --sg-random 1 also a random SteerGen subset of the same
+size (H3) · results (results.md: scores ± SE, k = 0 success, CMI, curves, figures, stage wall times,
+Pearson r of CMI vs steerability with a scatter plot). A stage whose output is complete is skipped
+(the tools resume themselves otherwise); config.json holds the resolved presets (a rerun with other
+values is refused), stages.json every stage's wall time (both atomic). stdout: the results table.
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import shlex
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tools"))
+import cmi  # noqa: E402
+import collect_demos  # noqa: E402
+import dataset  # noqa: E402
+import evaluate  # noqa: E402
+import lcmlog  # noqa: E402
+import log_to_dataset  # noqa: E402
+import srbc  # noqa: E402
+import steer_scores  # noqa: E402
+import steergen  # noqa: E402
+import train_bc  # noqa: E402
+from cli import UserError  # noqa: E402
+
+FORMAT_VERSION = 1
+# preset constants; each has a flag of the same name (-1 / "" = the preset's value)
+QUICK = dict(tasks="all", per_task=10, hidden=256, layers=3, batch=256, base_steps=3000, ft_steps=1500, ft_lr=1e-4,
+             srbc_steps=1500, eval_quick=1, eval_sources="3,4,6", eval_targets="all", eval_steps="0:100:5",
+             eval_repeats=1, step_limit=300, states_per_task=2, cmi_steps="0:50:10", cmi_samples=32,
+             cmi_low_fraction=0.5, sg_stride=10, sg_demo_pairs=1, sg_random=0, srbc_band="0.2:0.9", srbc_attempts=50,
+             srbc_batch=10, srbc_max_rollouts=300, srbc_total=2000, srbc_policy="serve", snippet_frames=5)
+PRESETS = {
+    "smoke": dict(QUICK, tasks="open_middle_drawer,turn_on_stove", per_task=4, hidden=64, layers=2, batch=64,
+                  base_steps=1500, ft_steps=300, srbc_steps=300, eval_quick=0, eval_sources="0,9", eval_targets="0,9",
+                  eval_steps="0:20:10", eval_repeats=2, step_limit=150, cmi_steps="0:50:25", cmi_samples=8,
+                  cmi_low_fraction=1.0, sg_stride=25, sg_demo_pairs=2, srbc_band="0:1", srbc_attempts=8,
+                  srbc_batch=4, srbc_max_rollouts=32, srbc_total=20, srbc_policy="expert"),
+    "quick": QUICK,
+    "full": dict(QUICK, per_task=50, base_steps=28000, ft_steps=8000, srbc_steps=4000, eval_quick=0,
+                 eval_sources="all", eval_repeats=10, states_per_task=5, cmi_steps="0:50:5", sg_stride=1,
+                 sg_random=1, srbc_max_rollouts=20000),
+}
+# smoke only: a few-hundred-step policy never succeeds after a switch, so SRBC collects with the scripted expert
+EXPERT = f"{sys.executable} {ROOT / 'tools' / 'expert.py'} --lcm-url {{lcm_url}}"
+ROWS = {"base": "base", "steergen": "+SteerGen", "srbc": "+SteerGen+SRBC", "cast": "CAST-style",
+        "steergen_random": "+SteerGen (random subset)"}
+
+
+@dataclass
+class Args:
+    preset: str = "quick"          # smoke | quick | full: the constants below left at -1 / "" take its values
+    out: str = ""                  # output directory ("" = runs/resteer_<preset>)
+    write_docs: bool = False       # also write docs/results.md, figures copied to docs/results/resteer_<preset>/
+    lcm_url: str = ""              # use the sim daemon on this bus ("" = start a private one, udpm ttl=0)
+    sim_id: str = "resteer"        # id of that sim daemon
+    envs: int = 8                  # envs of the private sim daemon
+    threads: int = 2               # physics threads of the private sim daemon
+    tasks: str = ""                # demo tasks: comma list of names (waypoints.TASKS) or all
+    per_task: int = -1             # demonstrations per task
+    hidden: int = -1               # policy velocity MLP width
+    layers: int = -1               # policy velocity MLP hidden layers
+    batch: int = -1                # training batch (every training stage)
+    base_steps: int = -1           # optimizer steps of the base policy (from scratch, lr 3e-4)
+    ft_steps: int = -1             # fine-tuning steps of the SteerGen and CAST-style policies
+    ft_lr: float = -1.0            # peak learning rate of every fine-tune (SRBC too)
+    srbc_steps: int = -1           # SRBC fine-tuning steps
+    eval_quick: int = -1           # 1: evaluate.py --quick grid (k = 0, 20, .., 80, 1 repeat); 0: --eval-steps x --eval-repeats
+    eval_sources: str = ""         # evaluated source tasks (indices or all)
+    eval_targets: str = ""         # evaluated target tasks (indices or all)
+    eval_steps: str = ""           # switch steps start:stop:stride (eval_quick 0)
+    eval_repeats: int = -1         # rollouts per cell (eval_quick 0)
+    step_limit: int = -1           # policy steps per rollout (evaluations and SRBC collection)
+    states_per_task: int = -1      # CMI states log: the first N demo episodes of each task
+    cmi_steps: str = ""            # CMI states: steps start:stop:stride of those episodes
+    cmi_samples: int = -1          # CMI: action chunks per instruction and state
+    cmi_low_fraction: float = -1.0  # base CMI: the low-CMI tuples are this lowest fraction per source task
+    sg_stride: int = -1            # SteerGen: bridges at steps 0:50:stride
+    sg_demo_pairs: int = -1        # SteerGen: demo j of A -> demo j of B for j < this
+    sg_random: int = -1            # 1: also a random SteerGen subset of the CMI subset's size, fine-tuned + evaluated (H3)
+    srbc_band: str = ""            # SRBC: success-rate band lo:hi of (source, target) pairs in eval_steergen
+    srbc_attempts: int = -1        # SRBC: rollouts per configuration at most
+    srbc_batch: int = -1           # SRBC: repeats per batch
+    srbc_max_rollouts: int = -1    # SRBC: rollouts at most
+    srbc_total: int = -1           # SRBC: episodes in the SRBC set
+    srbc_policy: str = ""          # SRBC collection: serve (the SteerGen policy's own rollouts) or expert (smoke only)
+    snippet_frames: int = -1       # CAST-style: frames kept of each bridge (its first action snippet)
+
+
+def write_json(path: Path, obj, sort_keys: bool = True) -> None:
+    lcmlog.write_atomic(str(path), (json.dumps(obj, indent=1, sort_keys=sort_keys) + "\n").encode())
+
+
+def resolve(args: Args) -> dict:
+    if args.preset not in PRESETS:
+        raise UserError(f"--preset {args.preset!r}: one of {', '.join(PRESETS)}")
+    cfg = dict(PRESETS[args.preset], preset=args.preset, format_version=FORMAT_VERSION)
+    for k, v in PRESETS[args.preset].items():
+        given = getattr(args, k)
+        if given not in (-1, ""):
+            cfg[k] = type(v)(given)
+    if cfg["srbc_policy"] not in ("serve", "expert"):
+        raise UserError(f"--srbc-policy {cfg['srbc_policy']!r}: serve or expert")
+    return cfg
+
+
+def command(args: Args) -> str:
+    """The command line that reproduces this run (flags that differ from the defaults)."""
+    parts = [".venv/bin/python tools/resteer_loop.py"]
+    for f in fields(Args):
+        v = getattr(args, f.name)
+        if v != f.default:
+            flag = "--" + f.name.replace("_", "-")
+            parts.append(flag if v is True else f"--no-{flag[2:]}" if v is False else f"{flag} {shlex.quote(str(v))}")
+    return " ".join(parts)
+
+
+def first_snippet(src: str, dst: str, n_frames: int) -> dict:
+    """CAST-style labels: every episode of src cut to its first n_frames frames, per-episode arrays kept consistent."""
+    a, meta = dataset.load(src)
+    start, count = a["episode_frame_start"].astype(np.int64), a["episode_frame_count"].astype(np.int64)
+    keep = np.minimum(count, n_frames)
+    rel = np.arange(len(a["episode"])) - start[a["episode"]]
+    m = rel < keep[a["episode"]]
+    cut = count > n_frames                      # these end at the observation of frame n_frames
+    fin = (start + n_frames)[cut]
+    out = {k: (v if k.startswith(("episode_", "final_")) else v[m]).copy() for k, v in a.items()}
+    out["episode_frame_count"] = keep.astype(a["episode_frame_count"].dtype)
+    out["episode_frame_start"] = np.concatenate([[0], np.cumsum(keep)[:-1]]).astype(start.dtype)
+    for k in [k for k in a if k.startswith("final_")]:
+        out[k][cut] = a[k[len("final_"):]][fin]
+    out["episode_task_id"][cut] = a["task_id"][fin]
+    out["episode_success"][cut] = a["task_success"][fin, a["task_id"][fin]]
+    out["episode_end_reason"][cut] = 0        # no end event in the cut episode
+    d = a["dist_to_go_m"] - np.where(cut, a["dist_to_go_m"][np.minimum(start + n_frames, len(m) - 1)], 0)[a["episode"]]
+    out["dist_to_go_m"] = d[m].astype(a["dist_to_go_m"].dtype)   # path left to the new final observation
+    meta["counts"] = dict(meta.get("counts", {}), frames=int(m.sum()))
+    meta["cast"] = {"from": os.path.basename(src), "snippet_frames": n_frames}
+    dataset.save(dst, out, meta)
+    return {"episodes": len(keep), "frames": int(m.sum())}
+
+
+class Loop:
+    def __init__(self, args: Args, cfg: dict, out: Path):
+        self.args, self.c, self.out = args, cfg, out
+        self.url, self.sim = args.lcm_url, None
+        self.stages = json.loads((out / "stages.json").read_text()) if (out / "stages.json").exists() else {}
+
+    def bus(self) -> str:
+        """The bus with our sim daemon (started on first use)."""
+        if not self.url:
+            self.url = f"udpm://239.255.76.67:{6200 + os.getpid() % 700}?ttl=0"
+        if self.sim is None and not self.args.lcm_url:
+            self.sim = subprocess.Popen([str(ROOT / "build" / "resteer-sim"), "--lcm-url", self.url, "--sim-id",
+                                         self.args.sim_id, "--envs", str(self.args.envs), "--threads",
+                                         str(self.args.threads)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        return self.url
+
+    def close(self) -> None:
+        if self.sim is not None:
+            srbc.stop_policy(self.sim)
+
+    def stage(self, name: str, output: Path, fn) -> None:
+        st = self.stages.setdefault(name, {"done": False, "wall_s": 0.0})
+        if st["done"] and output.exists():
+            st["last_run"] = "skipped"
+            print(f"resteer: {name}: complete, skipped", file=sys.stderr)
+            write_json(self.out / "stages.json", self.stages, sort_keys=False)   # pipeline order
+            return
+        print(f"resteer: {name}: running", file=sys.stderr)
+        t0 = time.time()
+        try:
+            with contextlib.redirect_stdout(sys.stderr):     # our stdout: only the results table
+                fn()
+            if not output.exists():
+                raise UserError(f"stage {name} finished without writing {output}")
+            st.update(done=True, last_run="ran")
+        finally:                                             # an interrupted stage's time counts too
+            st["wall_s"] = round(st["wall_s"] + time.time() - t0, 1)
+            write_json(self.out / "stages.json", self.stages, sort_keys=False)   # pipeline order
+
+    def train(self, name: str, data: str, steps: int, init: str = "") -> Path:
+        d = self.out / name
+        ta = train_bc.Args(data=data, out=str(d), steps=steps, batch=self.c["batch"], hidden=self.c["hidden"],
+                           layers=self.c["layers"], init=init, ckpt_every=max(steps // 4, 1),
+                           progress=sys.stderr.isatty(),
+                           **(dict(lr=self.c["ft_lr"], warmup=min(200, steps // 5)) if init else
+                              dict(warmup=min(500, steps // 5))))
+        self.stage(name, d / "policy" / "config.json", lambda: train_bc.main(ta))   # train_bc resumes itself
+        return d / "policy"
+
+    def evaluate(self, label: str, ckpt: Path) -> None:
+        d, c = self.out / f"eval_{label}", self.c
+
+        def run():
+            url = self.bus()
+            pol = srbc.start_policy(srbc.Args(lcm_url=url), str(ckpt), d / "policy.log")
+            try:
+                evaluate.main(evaluate.Args(out=str(d), quick=bool(c["eval_quick"]), sources=c["eval_sources"],
+                                            targets=c["eval_targets"], steps=c["eval_steps"],
+                                            repeats=c["eval_repeats"], step_limit=c["step_limit"], lcm_url=url,
+                                            sims=self.args.sim_id, discover_s=1.0))
+            finally:
+                srbc.stop_policy(pol)
+        self.stage(f"eval_{label}", d / "summary.json", run)
+
+    def cmi(self, label: str, ckpt: Path) -> None:
+        d = self.out / f"cmi_{label}"
+        ca = cmi.Args(log=str(self.out / "states.lcmlog"), checkpoint=str(ckpt), steps=self.c["cmi_steps"],
+                      samples=self.c["cmi_samples"], out=str(d), plots=label == "base",
+                      low_fraction=self.c["cmi_low_fraction"] if label == "base" else 0.5)
+
+        def run():
+            if not (self.out / "states.lcmlog").exists():
+                self.states_log()
+            cmi.main(ca)
+        self.stage(f"cmi_{label}", d / "weights.json", run)
+
+    def states_log(self) -> None:
+        """The first states_per_task demo episodes of every task, concatenated into one log."""
+        events = []
+        for task in sorted(p for p in (self.out / "demos").iterdir() if p.is_dir()):
+            for f in sorted(task.glob("*.lcmlog.zst"))[:self.c["states_per_task"]]:
+                events += [(e.utime, e.channel, e.data) for e in lcmlog.read(str(f))]
+        lcmlog.write(str(self.out / "states.lcmlog"), events)
+
+
+def pearson(x: list, y: list):
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    ok = np.isfinite(x) & np.isfinite(y)
+    if ok.sum() < 3 or np.std(x[ok]) == 0 or np.std(y[ok]) == 0:
+        return None
+    return float(np.corrcoef(x[ok], y[ok])[0, 1])
+
+
+def figures(rows: list[dict], out: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(5, 3.6))
+    for r in rows:
+        ax.scatter(r["cmi"], r["s"]["steerability_score"])
+        ax.annotate(r["name"], (r["cmi"], r["s"]["steerability_score"]), fontsize=7)
+    ax.set_xlabel("mean normalized CMI (states log)")
+    ax.set_ylabel("steerability (j != i)")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "cmi_vs_steerability.png", dpi=110)
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    for r in rows:
+        ks = r["s"]["switch_steps"]
+        ax.plot(ks, [r["s"]["score_by_switch_step"][str(k)] for k in ks], marker="o", label=r["name"])
+    ax.set_xlabel("switch step k")
+    ax.set_ylabel("success of the new task (j != i)")
+    ax.set_ylim(0, 1)
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "curves.png", dpi=110)
+    plt.close(fig)
+
+
+def report(loop: Loop, labels: list[str], link) -> str:
+    """results.md: link(path) gives the relative link of a figure."""
+    f = lambda x: "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.3f}"  # noqa: E731
+    rows = []
+    for lb in labels:
+        s = json.loads((loop.out / f"eval_{lb}" / "summary.json").read_text())
+        k0 = [v["0"] for t in s["per_task"].values() for v in t["success_rate"].values() if v.get("0") is not None]
+        c = json.loads((loop.out / f"cmi_{lb}" / "cmi_summary.json").read_text())["overall"]["cmi_normalized"]
+        rows.append({"label": lb, "name": ROWS[lb], "s": s, "k0": float(np.mean(k0)) if k0 else None, "cmi": c})
+    figures(rows, loop.out)
+    r = pearson([x["cmi"] for x in rows], [x["s"]["steerability_score"] for x in rows])
+    st, cfg = loop.stages, loop.c
+    lines = [f"# ReSteer loop results ({cfg['preset']} preset)", "", "Reproduce (inside the netns wrapper, "
+             "see the Makefile):", "", "```", command(loop.args), "```", "",
+             "| checkpoint | steerability (j != i) | incl. j = i | single-task (k = 0 cells) | CMI (mean normalized) "
+             "| rollouts |", "|---|---|---|---|---|---|"]
+    for x in rows:
+        s = x["s"]
+        lines.append(f"| {x['name']} | {f(s['steerability_score'])} ± {f(s['steerability_score_se'])} | "
+                     f"{f(s['score_incl_same_task'])} ± {f(s['score_incl_same_task_se'])} | {f(x['k0'])} | "
+                     f"{f(x['cmi'])} | {s['num_rollouts']} |")
+    lines += ["", f"H2: Pearson r of CMI vs steerability over these {len(rows)} checkpoints: **{f(r)}** "
+              f"([scatter]({link(loop.out / 'cmi_vs_steerability.png')}))", "",
+              f"## Per source task and switch step ([curves]({link(loop.out / 'curves.png')}))", "",
+              steer_scores.compare([x["s"] for x in rows], [x["name"] for x in rows]), "", "## Figures", ""]
+    for x in rows:
+        d = loop.out / f"eval_{x['label']}"
+        lines.append(f"- {x['name']}: [heatmaps]({link(d / 'heatmap_grid.png')}), "
+                     f"[curve]({link(d / 'score_by_switch_step.png')})")
+    lines += ["", "## Wall time per stage", "", "| stage | wall time (s) |", "|---|---|"]
+    lines += [f"| {n} | {v['wall_s']:.1f} |" for n, v in st.items()]
+    lines += [f"| **total** | **{sum(v['wall_s'] for v in st.values()):.1f}** |", "",
+              "Configuration: " + ", ".join(f"{k} {v}" for k, v in sorted(cfg.items())), ""]
+    return "\n".join(lines)
+
+
+def main(args: Args) -> int:
+    cfg = resolve(args)
+    out = Path(args.out or f"runs/resteer_{args.preset}")
+    out.mkdir(parents=True, exist_ok=True)
+    if (out / "config.json").exists() and json.loads((out / "config.json").read_text()) != cfg:
+        raise UserError(f"{out} holds a ReSteer run with another configuration; use another --out")
+    write_json(out / "config.json", cfg)
+    loop, c = Loop(args, cfg, out), cfg
+    demos, sg = out / "demos.rsd.zst", out / "steergen"
+    try:
+        def demos_stage():
+            collect_demos.main(collect_demos.Args(out=str(out / "demos"), per_task=c["per_task"], tasks=c["tasks"],
+                                                  lcm_url=loop.bus(), sim_id=args.sim_id))
+            log_to_dataset.main(log_to_dataset.Args(inputs=[str(out / "demos")], out=str(demos), only_success=True))
+        loop.stage("demos", demos, demos_stage)
+        ckpt = {"base": loop.train("base", str(demos), c["base_steps"])}
+        loop.evaluate("base", ckpt["base"])
+        loop.cmi("base", ckpt["base"])
+
+        def bridges(d: Path, select: str):
+            steergen.main(steergen.Args(demos=str(demos), out=str(d), steps=f"0:50:{c['sg_stride']}",
+                                        demo_pairs=c["sg_demo_pairs"], follow_target=True, select=select,
+                                        tuples=str(out / "cmi_base" / "low_cmi.json"), lcm_url=loop.bus(),
+                                        sim_id=args.sim_id))
+        loop.stage("steergen", sg / "steergen.rsd.zst", lambda: bridges(sg, "cmi"))
+        data = f"{demos}:1,{sg / 'steergen.rsd.zst'}:3"
+        ckpt["steergen"] = loop.train("ft_steergen", data, c["ft_steps"], str(ckpt["base"]))
+        loop.evaluate("steergen", ckpt["steergen"])
+        loop.cmi("steergen", ckpt["steergen"])
+        srbc_out = out / "srbc"
+        sa = srbc.Args(out=str(srbc_out), eval=str(out / "eval_steergen"), group="pair", band=c["srbc_band"],
+                       init=str(ckpt["steergen"]), collect_checkpoint=str(ckpt["steergen"]), train_data=data,
+                       srbc_weight=15.0, attempts=c["srbc_attempts"], batch=c["srbc_batch"],
+                       max_rollouts=c["srbc_max_rollouts"], total=c["srbc_total"], train_steps=c["srbc_steps"],
+                       train_lr=c["ft_lr"], train_warmup=min(200, c["srbc_steps"] // 5), train_batch=c["batch"],
+                       step_limit=c["step_limit"], sims=args.sim_id, discover_s=1.0,
+                       policy=EXPERT if c["srbc_policy"] == "expert" else "serve")
+
+        def srbc_stage():
+            try:
+                srbc.main(srbc.Args(**{**asdict(sa), "lcm_url": loop.bus()}))
+            except UserError as e:     # nothing in the band, or no success: say what to widen
+                raise UserError(f"srbc: {e} (widen --srbc-band, e.g. 0:1, or raise --srbc-max-rollouts)") from None
+        loop.stage("srbc", srbc_out / "round-00" / "round.json", srbc_stage)
+        ckpt["srbc"] = srbc_out / "round-00" / "ckpt" / "policy"
+        loop.evaluate("srbc", ckpt["srbc"])
+        loop.cmi("srbc", ckpt["srbc"])
+        cast = out / "cast.rsd.zst"
+        loop.stage("cast_data", cast, lambda: print(json.dumps(first_snippet(
+            str(sg / "steergen.rsd.zst"), str(cast), c["snippet_frames"]))))
+        ckpt["cast"] = loop.train("ft_cast", f"{demos}:1,{cast}:3", c["ft_steps"], str(ckpt["base"]))
+        loop.evaluate("cast", ckpt["cast"])
+        loop.cmi("cast", ckpt["cast"])
+        if c["sg_random"]:        # H3: the same bridges, a random subset of the CMI subset's size
+            rnd = out / "steergen_random"
+
+            def random_subset():   # the finished bridges are shared (hard-linked logs): only the selection differs
+                (rnd / "logs").mkdir(parents=True, exist_ok=True)
+                for p in sorted((sg / "logs").glob("*.lcmlog.zst")):
+                    if not (rnd / "logs" / p.name).exists():
+                        os.link(p, rnd / "logs" / p.name)
+                m = json.loads((sg / "manifest.json").read_text())
+                m["config"]["out"] = str(rnd)
+                write_json(rnd / "manifest.json", m)
+                bridges(rnd, "random")
+            loop.stage("steergen_random", rnd / "steergen.rsd.zst", random_subset)
+            ckpt["steergen_random"] = loop.train("ft_steergen_random", f"{demos}:1,{rnd / 'steergen.rsd.zst'}:3",
+                                                 c["ft_steps"], str(ckpt["base"]))
+            loop.evaluate("steergen_random", ckpt["steergen_random"])
+            loop.cmi("steergen_random", ckpt["steergen_random"])
+    finally:
+        loop.close()
+    labels = list(ckpt)
+    md = report(loop, labels, lambda p: os.path.relpath(p, out))
+    lcmlog.write_atomic(str(out / "results.md"), md.encode())
+    if args.write_docs:
+        figs, docs = ROOT / "docs" / "results" / f"resteer_{args.preset}", ROOT / "docs"
+        figs.mkdir(parents=True, exist_ok=True)
+
+        def link(p: Path) -> str:
+            q = figs / ("_".join(p.relative_to(out).parts))
+            shutil.copyfile(p, q)
+            return os.path.relpath(q, docs)
+        lcmlog.write_atomic(str(docs / "results.md"), report(loop, labels, link).encode())
+    print(md)
+    print(f"resteer: {out / 'results.md'}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    from cli import run
+    run(main, Args, __doc__)
