@@ -26,8 +26,8 @@ endif
 # netns wrapper: private loopback with a multicast route, so udpm traffic never leaves the host
 NETNS := unshare --net sh -c 'ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec "$$@"' sh
 
-.PHONY: all deps test demo bench resteer resteer-full clean
-all: $(SIM) $(BUILD)/.pyready
+.PHONY: all deps test demo demo-scripted bench resteer resteer-full clean
+all: $(SIM) $(BUILD)/zero-client $(BUILD)/.pyready
 
 deps: $(BUILD)/.apt $(VENV)/.ready
 
@@ -72,10 +72,21 @@ $(SIM): sim/resteer_sim.cc $(wildcard sim/*.h) $(BUILD)/.lcmgen $(BUILD)/.apt $(
 	  -L$(LCM_PREFIX)/lib -Wl,-rpath,$(abspath $(LCM_PREFIX)/lib) -llcm $(MJ_LINK) \
 	  -lopencv_imgcodecs -lopencv_core -lEGL -lpthread
 
+# bench/sim_throughput.py's driver: the lightest zero-action LCM client
+$(BUILD)/zero-client: bench/zero_client.cc $(BUILD)/.lcmgen $(BUILD)/.apt
+	$(CXX) -std=c++17 $(CXXFLAGS) -I$(LCMGEN)/cpp -I$(LCM_PREFIX)/include bench/zero_client.cc -o $@ \
+	  -L$(LCM_PREFIX)/lib -Wl,-rpath,$(abspath $(LCM_PREFIX)/lib) -llcm
+
 test: all
 	$(NETNS) $(PY) -m pytest -q tests
 
+# the main job: quick-protocol steerability of the bundled base and ReSteer checkpoints side by side
 demo: all
+	$(NETNS) $(PY) tools/compare_policies.py --checkpoints ckpt/base/policy,ckpt/resteer/policy \
+	  --labels base,ReSteer --out runs/demo
+
+# a scripted pick-and-place through the daemon, predicates per step, rendered frames
+demo-scripted: all
 	$(NETNS) $(PY) tools/demo.py
 
 bench: all

@@ -6,7 +6,9 @@
    (one process per thread, run concurrently for 2 threads). Ceiling = raw rate / 25.
 2. daemon: `resteer-sim --envs 8 --threads T` driven over LCM by a zero-action client
    (chunks of 10, execute 5, episodes of 300 steps); control steps/s counted from
-   the observations the client receives.
+   the observations the client receives. Two clients: build/zero-client (C++, ~1 % of a core:
+   measures the daemon) and the Python one (SimClient + header peek, ~13 % of a core: what a
+   Python policy process adds on the same two cores).
 Raw and daemon windows alternate (--rounds), because this VM's CPU speed drifts by 30 % within
 minutes; each round gives one ratio, the table shows the median and the range.
 3. memory: peak RSS (VmHWM) of daemons with 1 and 33 envs -> MB per env.
@@ -29,6 +31,7 @@ from simbus import OBS, Bus, SimClient, peek_observation  # noqa: E402
 from resteer import observation_t, sim_command_t  # noqa: E402
 
 SIM = ROOT / "build" / "resteer-sim"
+CLIENT = ROOT / "build" / "zero-client"
 SUBSTEPS = 25
 
 
@@ -50,6 +53,28 @@ def raw_rate(steps: int, procs: int) -> float:
         out, _ = p.communicate()
         total += float(out.split()[1])
     return total
+
+
+class CppDriver:
+    """The same daemon driven by build/zero-client (C++): one client process per window."""
+
+    def __init__(self, url: str, envs: int, threads: int):
+        self.url, self.envs, self.round = url, envs, 0
+        self.proc = subprocess.Popen([str(SIM), "--lcm-url", url, "--envs", str(envs), "--threads",
+                                      str(threads), "--sim-id", "bench"], stderr=subprocess.DEVNULL)
+        SimClient(Bus(url), "bench").wait_info()
+
+    def measure(self, window_s: float) -> float:
+        self.round += 1
+        out = subprocess.run([str(CLIENT), "--lcm-url", self.url, "--sim-id", "bench", "--envs",
+                              str(self.envs), "--seed-base", str(100 * self.round), "--warmup-s", "1",
+                              "--window-s", str(window_s)], capture_output=True, text=True, check=True)
+        time.sleep(0.3)   # the last queued actions run out before the raw baseline starts
+        return float(out.stdout.split()[0])
+
+    def close(self):
+        self.proc.kill()
+        self.proc.wait()
 
 
 class Driver:
@@ -143,10 +168,12 @@ def main(args: Args) -> dict:
     res: dict = {"rounds": args.rounds}
     port = 7990
     rows = []
-    for threads in (1, 2):
-        print(f"{args.envs} envs, {threads} thread(s): {args.rounds} rounds of raw mj_step "
-              f"({threads} process(es)) then the daemon, {args.window_s:.0f} s each ...", file=sys.stderr)
-        drv = Driver(f"udpm://239.255.76.67:{port + threads}?ttl=0", args.envs, threads)
+    for threads, client in ((1, "C++"), (2, "C++"), (1, "Python"), (2, "Python")):
+        print(f"{args.envs} envs, {threads} thread(s), {client} client: {args.rounds} rounds of raw "
+              f"mj_step ({threads} process(es)) then the daemon, {args.window_s:.0f} s each ...",
+              file=sys.stderr)
+        url = f"udpm://239.255.76.67:{port + threads + (10 if client == 'C++' else 0)}?ttl=0"
+        drv = (CppDriver if client == "C++" else Driver)(url, args.envs, threads)
         raws, rates, ratios = [], [], []
         steps = args.raw_steps
         try:
@@ -162,11 +189,12 @@ def main(args: Args) -> dict:
         finally:
             drv.close()
         med = float(np.median(ratios))
-        rows.append((threads, float(np.median(rates)), float(np.median(raws)) / SUBSTEPS, med,
+        rows.append((threads, client, float(np.median(rates)), float(np.median(raws)) / SUBSTEPS, med,
                      min(ratios), max(ratios)))
-        res[f"raw_mj_step_per_s_{threads}threads"] = raws
-        res[f"daemon_steps_per_s_{threads}threads"] = rates
-        res[f"ratio_{threads}threads"] = med
+        tag = f"{threads}threads_{client.lower().replace('+', 'p')}"
+        res[f"raw_mj_step_per_s_{tag}"] = raws
+        res[f"daemon_steps_per_s_{tag}"] = rates
+        res[f"ratio_{tag}"] = med
     print("measuring memory ...", file=sys.stderr)
     m1 = peak_rss_mb(f"udpm://239.255.76.67:{port + 5}?ttl=0", 1)
     mn = peak_rss_mb(f"udpm://239.255.76.67:{port + 6}?ttl=0", args.mem_envs)
@@ -175,10 +203,10 @@ def main(args: Args) -> dict:
 
     print(f"ceiling = raw mj_step/s of the same model / {SUBSTEPS} substeps, measured in "
           f"{args.rounds} rounds alternating with the daemon (ratio per round; median, min-max)\n")
-    print("| threads | envs | daemon control steps/s | ceiling steps/s | ratio (median) | min-max |")
-    print("|---|---|---|---|---|---|")
-    for t, rate, ceil, ratio, lo, hi in rows:
-        print(f"| {t} | {args.envs} | {rate:.0f} | {ceil:.0f} | {ratio:.2f} | {lo:.2f}-{hi:.2f} |")
+    print("| threads | envs | client | daemon control steps/s | ceiling steps/s | ratio (median) | min-max |")
+    print("|---|---|---|---|---|---|---|")
+    for t, client, rate, ceil, ratio, lo, hi in rows:
+        print(f"| {t} | {args.envs} | {client} | {rate:.0f} | {ceil:.0f} | {ratio:.2f} | {lo:.2f}-{hi:.2f} |")
     print(f"\npeak RSS: {m1:.1f} MB with 1 env, {mn:.1f} MB with {args.mem_envs} envs "
           f"-> {per_env:.2f} MB per env")
     return res
