@@ -82,7 +82,7 @@ test: all
 
 # the main job: quick-protocol steerability of the bundled base and ReSteer checkpoints side by side
 demo: all
-	$(NETNS) $(PY) tools/compare_policies.py --checkpoints ckpt/base/policy,ckpt/resteer/policy \
+	@$(NETNS) $(PY) tools/compare_policies.py --checkpoints ckpt/base/policy,ckpt/resteer/policy \
 	  --labels base,ReSteer --out runs/demo
 
 # a scripted pick-and-place through the daemon, predicates per step, rendered frames
