@@ -882,16 +882,24 @@ class Daemon {
       reject(ch, a.env_id, -1, bad);
       return;
     }
-    // valid but late (an old episode, step or instruction): drop quietly
-    if (e.status != sim_info_t::ENV_RUNNING || a.episode_id != e.episode || a.obs_step != e.step ||
-        a.instruction != e.instruction || !e.queue.empty()) {
+    // Real-time: the clock did not wait for the policy, so a chunk answering an earlier step of
+    // this episode (same instruction, no switch since) runs from the action for the current step.
+    int skip = 0;
+    if (o_.realtime_hz > 0 && e.status == sim_info_t::ENV_RUNNING && a.episode_id == e.episode &&
+        a.instruction == e.instruction && a.obs_step < e.step && a.obs_step >= e.instruction_step &&
+        e.queue.empty())
+      skip = e.step - a.obs_step;
+    // valid but late (an old episode, step or instruction, or all its actions are past): drop quietly
+    if (e.status != sim_info_t::ENV_RUNNING || a.episode_id != e.episode ||
+        (a.obs_step != e.step && skip == 0) || skip >= a.n_execute || a.instruction != e.instruction ||
+        !e.queue.empty()) {
       stale_++;
       if (o_.verbose)
         std::fprintf(stderr, "resteer-sim: stale chunk for env %d (episode %lld step %d)\n", e.id,
                      (long long)a.episode_id, a.obs_step);
       return;
     }
-    for (int i = 0; i < a.n_execute; i++) {
+    for (int i = skip; i < a.n_execute; i++) {
       Action act;
       for (int k = 0; k < 7; k++) act[k] = a.actions[i][k];
       e.queue.push_back(act);

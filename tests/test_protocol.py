@@ -100,3 +100,34 @@ def test_scene_grasps_by_friction_only():
     for obj in ("bowl", "plate", "cream_cheese", "wine_bottle"):
         assert bodies[obj].find("freejoint") is not None, f"{obj} must be a free body"
         assert bodies[obj].get("mocap") != "true"
+
+
+def test_realtime_late_chunk_runs_from_the_current_step(url):
+    """Real time does not wait for the policy: a chunk answering step s that arrives at step t > s
+    runs from its action t - s; a chunk whose executed part is all in the past is dropped."""
+    with sim_daemon(url, "--realtime-hz", 20):
+        sim = client(url)
+        o = sim.reset(0, seed=4, instruction=TASKS[3], step_limit=1000)
+        o = sim.wait(lambda: (m := sim.obs.get(0)) and m.step >= 2 and m, "step 2", 5)
+        chunk = np.zeros((10, 7))
+        chunk[:, 0] = 0.05 * (np.arange(10) + 1)    # action i moves x by 0.05 (i + 1): its index is visible
+        chunk[:, 6] = -1
+        sim.wait(lambda: sim.obs[0].step >= o.step + 3, "three steps later", 5)
+        sim.send_chunk(o, chunk, 10)
+        seen = []
+        t_end = time.time() + 2.0
+        while time.time() < t_end:
+            sim.bus.handle(0.05)
+            m = sim.obs[0]
+            if m.last_action[0] != 0 and (not seen or seen[-1].step != m.step):
+                seen.append(m)
+        assert len(seen) >= 3
+        idx = [int(round(m.last_action[0] / 0.05)) - 1 for m in seen]
+        assert idx == [m.step - 1 - o.step for m in seen]       # action for step t is index t - s
+        assert idx[0] >= 3 and idx[-1] == 9                     # the elapsed ones were skipped
+        old = sim.obs[0]
+        sim.wait(lambda: sim.obs[0].step >= old.step + 3, "three more steps", 5)
+        sim.send_chunk(old, chunk, 2)                           # both actions already past: dropped
+        time.sleep(0.5)
+        sim.bus.handle(0.1)
+        assert sim.obs[0].last_action[0] == 0
