@@ -55,13 +55,17 @@ def raw_rate(steps: int, procs: int) -> float:
     return total
 
 
+def start_daemon(url: str, envs: int, threads: int) -> subprocess.Popen:
+    return subprocess.Popen([str(SIM), "--lcm-url", url, "--envs", str(envs), "--threads", str(threads),
+                             "--sim-id", "bench"], stderr=subprocess.DEVNULL)
+
+
 class CppDriver:
     """The same daemon driven by build/zero-client (C++): one client process per window."""
 
     def __init__(self, url: str, envs: int, threads: int):
         self.url, self.envs, self.round = url, envs, 0
-        self.proc = subprocess.Popen([str(SIM), "--lcm-url", url, "--envs", str(envs), "--threads",
-                                      str(threads), "--sim-id", "bench"], stderr=subprocess.DEVNULL)
+        self.proc = start_daemon(url, envs, threads)
         SimClient(Bus(url), "bench").wait_info()
 
     def measure(self, window_s: float) -> float:
@@ -81,8 +85,7 @@ class Driver:
     """A daemon with `envs` envs and a zero-action client that can pause (envs then wait idle)."""
 
     def __init__(self, url: str, envs: int, threads: int):
-        self.proc = subprocess.Popen([str(SIM), "--lcm-url", url, "--envs", str(envs), "--threads",
-                                      str(threads), "--sim-id", "bench"], stderr=subprocess.DEVNULL)
+        self.proc = start_daemon(url, envs, threads)
         self.bus = Bus(url)
         self.sim = SimClient(self.bus, "bench")
         self.sim.wait_info()

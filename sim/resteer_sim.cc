@@ -21,7 +21,6 @@
 #include <cstdio>
 #include <cstring>
 #include <deque>
-#include <functional>
 #include <lcm/lcm-cpp.hpp>
 #include <mutex>
 #include <stdexcept>
@@ -29,6 +28,7 @@
 
 #include "libero_goal.h"
 #include "osc.h"
+#include "pool.h"
 #include "render.h"
 #include "resteer/action_chunk_t.hpp"
 #include "resteer/event_t.hpp"
@@ -86,65 +86,6 @@ static int64_t now_us() {
 // MuJoCo's default error handler exits the process; ours throws, and the step catches it.
 static void mj_error_throw(const char* msg) { throw std::runtime_error(std::string("mujoco: ") + msg); }
 static void mj_warning_print(const char* msg) { std::fprintf(stderr, "resteer-sim: mujoco warning: %s\n", msg); }
-
-// Minimal fork-join pool: run(n, f) calls f(0..n-1) on all threads and waits.
-class Pool {
- public:
-  explicit Pool(int threads) {
-    for (int i = 1; i < threads; i++) workers_.emplace_back([this] { loop(); });
-  }
-  ~Pool() {
-    {
-      std::lock_guard<std::mutex> l(m_);
-      stop_ = true;
-    }
-    cv_.notify_all();
-    for (auto& t : workers_) t.join();
-  }
-  void run(int n, const std::function<void(int)>& f) {
-    if (workers_.empty() || n == 1) {
-      for (int i = 0; i < n; i++) f(i);
-      return;
-    }
-    {
-      std::lock_guard<std::mutex> l(m_);
-      job_ = &f;
-      n_ = n;
-      next_ = 0;
-      busy_ = int(workers_.size());
-      gen_++;
-    }
-    cv_.notify_all();
-    for (int i; (i = next_++) < n;) f(i);
-    std::unique_lock<std::mutex> l(m_);
-    done_cv_.wait(l, [this] { return busy_ == 0; });
-  }
-
- private:
-  void loop() {
-    uint64_t seen = 0;
-    for (;;) {
-      std::unique_lock<std::mutex> l(m_);
-      cv_.wait(l, [&] { return stop_ || gen_ != seen; });
-      if (stop_) return;
-      seen = gen_;
-      const std::function<void(int)>* f = job_;
-      int n = n_;
-      l.unlock();
-      for (int i; (i = next_++) < n;) (*f)(i);
-      l.lock();
-      if (--busy_ == 0) done_cv_.notify_one();
-    }
-  }
-  std::vector<std::thread> workers_;
-  std::mutex m_;
-  std::condition_variable cv_, done_cv_;
-  const std::function<void(int)>* job_ = nullptr;
-  std::atomic<int> next_{0};
-  int n_ = 0, busy_ = 0;
-  uint64_t gen_ = 0;
-  bool stop_ = false;
-};
 
 using Action = std::array<double, 7>;
 
@@ -211,7 +152,6 @@ class Daemon {
       e.first_success.assign(scene_.tasks.size(), -1);
       e.success_now.assign(scene_.tasks.size(), 0);
     }
-    pool_.reset(new Pool(o_.threads));
     env_mu_ = std::vector<std::mutex>(envs_.size());
     auto sub = [&](const char* ch, void (Daemon::*h)(const lcm::ReceiveBuffer*, const std::string&)) {
       lcm_.subscribe(ch, h, this)->setQueueCapacity(10000);
@@ -322,6 +262,7 @@ class Daemon {
   }
 
   int run_realtime() {
+    pool_.reset(new Pool(o_.threads));
     const int64_t info_period_us = int64_t(1e6 / std::max(o_.info_hz, 1e-3));
     const int64_t tick_us = int64_t(1e6 / o_.realtime_hz);
     int64_t next_info = 0, next_tick = now_us();
