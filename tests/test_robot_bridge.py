@@ -277,16 +277,19 @@ def test_policy_process_openpi_droid_map_drives_the_bridge(url):
     with FakeOpenpi() as srv, bridge(url, "--instruction", "close the oven", "--cameras", "agentview=1,wrist=2"), \
             policy(url, srv.port, "--openpi-map", path, "--n-execute", 8) as pol:
         c = SimClient(Bus(url), "droid")
-        o0 = at_step(c, 0)
-        o8 = at_step(c, 8)
+        # the policy answers within milliseconds, so step 0 may be gone before this client looks:
+        # wait for a step >= 8 and compare with the reset pose
+        o8 = c.wait(lambda: (n := c.obs.get(0)) is not None and n.step >= 8 and n, "step 8")
         req = srv.requests[0]
         assert set(req) == set(DROID_MAP["inputs"]) and req["prompt"] == "close the oven"
         for k in ("observation/exterior_image_1_left", "observation/wrist_image_left"):
             assert req[k].shape == (224, 224, 3) and req[k].dtype == np.uint8
         assert np.allclose(req["observation/joint_position"], Q0, atol=1e-6)
         assert np.allclose(req["observation/gripper_position"], [0.0])                   # open
-        # the stand-in server answers actions[0][0] = len(prompt) / 100, zeros elsewhere (15 x 8)
-        assert np.allclose(np.asarray(o8.joint_pos) - o0.joint_pos, [0.14 * 0.2, 0, 0, 0, 0, 0, 0], atol=1e-5)
-        at_step(c, 16)                                   # replanned every 8 steps (open-loop horizon 8)
+        # the stand-in server answers actions[0][0] = len(prompt) / 100, zeros elsewhere (15 x 8):
+        # after s steps, the first actions of chunks 0, 8, ... < s have moved joint 0
+        moved = (o8.step - 1) // 8 + 1
+        assert np.allclose(np.asarray(o8.joint_pos) - Q0, [moved * 0.14 * 0.2, 0, 0, 0, 0, 0, 0], atol=1e-5)
+        c.wait(lambda: c.obs[0].step >= 16, "step 16")                                # replanned every 8 steps (open-loop horizon 8)
         assert len(srv.requests) >= 2 and {r["prompt"] for r in srv.requests} == {"close the oven"}
         assert pol.errors() == []
