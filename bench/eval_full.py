@@ -35,6 +35,7 @@ class Args:
     repeats: int = 10                      # rollouts per (source, target, k): 10 = the full protocol
     envs: int = 16                         # sim envs
     threads: int = 2                       # sim physics threads
+    gather_ms: float = 10.0                # policy process: batch observations arriving within this window
     raw_steps: int = 40000                 # mj_step calls per raw measurement process
     url: str = "udpm://239.255.76.67:7971?ttl=0"  # private bus
 
@@ -51,7 +52,8 @@ def main(args: Args) -> dict:
     sim = subprocess.Popen([str(ROOT / "build" / "resteer-sim"), "--lcm-url", args.url, "--sim-id", "bench",
                             "--envs", str(args.envs), "--threads", str(args.threads)], stderr=subprocess.DEVNULL)
     pol = subprocess.Popen([sys.executable, str(ROOT / "tools" / "serve_policy.py"), "--lcm-url", args.url,
-                            "--checkpoint", args.checkpoint, "--threads", "1"], stderr=subprocess.DEVNULL)
+                            "--checkpoint", args.checkpoint, "--threads", "1",
+                            "--gather-ms", str(args.gather_ms)], stderr=subprocess.DEVNULL)
     out = Path(args.out)
     done_before = set()
     if (out / "rollouts.jsonl").exists():

@@ -49,11 +49,12 @@ def run_eval(url, out, **kw):
     return s
 
 
-def policy(url):
+def policy(url, *extra):
     """The bundled base policy: stateless, its noise seeded per (layout, step, instruction), so a
     restarted process continues every rollout exactly as before."""
     return subprocess.Popen([sys.executable, str(ROOT / "tools" / "serve_policy.py"), "--lcm-url", url,
-                             "--checkpoint", str(ROOT / "ckpt" / "base" / "policy")], stderr=subprocess.DEVNULL)
+                             "--checkpoint", str(ROOT / "ckpt" / "base" / "policy"), *extra],
+                            stderr=subprocess.DEVNULL)
 
 
 def wait_records(path, n, timeout_s=60):
@@ -95,7 +96,7 @@ def test_resume_and_failures_give_the_uninterrupted_summary(tmp_path):
             pol.kill()
             pol.wait()
             time.sleep(1.5)
-            pol = policy(url)
+            pol = policy(url, "--gather-ms", "30")   # batching observations changes no result
             t.join(120)
             assert result.get("s") == reference
         finally:

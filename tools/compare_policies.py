@@ -39,7 +39,7 @@ class Args:
     out: str = "runs/demo"         # output directory
     quick: bool = True             # quick grid (else the full protocol, ~20,000 rollouts per checkpoint)
     noise_scale: float = -1.0      # policy sampling noise scale (-1: serve_policy.py's default)
-    envs: int = 8                  # envs of the private sim daemon
+    envs: int = 16                 # envs of the private sim daemon
     threads: int = 2               # physics threads of the private sim daemon
     lcm_url: str = ""              # use the sims on this bus ("" = start a private daemon)
     seed: int = 0                  # evaluation seed (layouts)
@@ -82,7 +82,7 @@ def main(args: Args) -> int:
             d.mkdir(parents=True, exist_ok=True)
             log = d / "policy.log"
             cmd = [sys.executable, str(ROOT / "tools" / "serve_policy.py"), "--checkpoint", ckpt,
-                   "--lcm-url", url]
+                   "--lcm-url", url, "--gather-ms", "10"]
             if args.noise_scale >= 0:
                 cmd += ["--noise-scale", str(args.noise_scale)]
             with open(log, "w") as lf:

@@ -51,6 +51,7 @@ class Args:
     threads: int = 1               # torch threads
     noise_scale: float = 0.5       # scale of the flow's initial noise for rollout chunks (< 1 = closer to the mode; 0.5 measured best, docs/performance.md); sample replies (CMI) always use 1
     run_s: float = 0.0             # exit after this many seconds (0 = until killed)
+    gather_ms: float = 0.0         # wait up to this long after an observation for others to batch with (lock-step evaluation: more rows per call, less CPU; 0 = answer at once, for real time)
 
 
 BATCH_ROWS = 8  # inference batch shape, fixed
@@ -272,6 +273,10 @@ def main(args: Args) -> int:
         if bus.handle(0.05):
             while bus.handle(0.0):  # drain what arrived together, then infer one batch
                 pass
+        if srv.pending and args.gather_ms > 0:   # let more envs join this batch (results do not change)
+            deadline = min(t0 for _, t0 in srv.pending.values()) + args.gather_ms / 1000
+            while len(srv.pending) < BATCH_ROWS and (left := deadline - time.monotonic()) > 0:
+                bus.handle(left)
         srv.flush()
     print(f"{args.policy_id}: {srv.n_chunks} chunks, {srv.n_samples} sample replies, "
           f"{srv.n_errors} errors", file=sys.stderr)

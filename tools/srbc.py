@@ -192,7 +192,7 @@ def start_policy(args: Args, checkpoint: str, log: Path):
     checkpoint = str(Path(checkpoint).resolve())     # the process runs in the repository root
     if args.policy == "serve":
         cmd = [sys.executable, str(ROOT / "tools" / "serve_policy.py"), "--checkpoint", checkpoint,
-               "--lcm-url", args.lcm_url]
+               "--lcm-url", args.lcm_url, "--gather-ms", "10"]
     else:
         cmd = shlex.split(args.policy.format(checkpoint=checkpoint, lcm_url=args.lcm_url, python=sys.executable))
     log.parent.mkdir(parents=True, exist_ok=True)
