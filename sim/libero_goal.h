@@ -40,6 +40,8 @@ struct Scene {
   std::vector<int> object_body, fixture_body, fixture_joint_qadr;
   std::vector<Task> tasks;
   std::vector<Placement> placements;
+  // scene-specific layout draws after the placements (e.g. a door angle); empty for libero_goal
+  std::function<void(const mjModel*, mjData*, Rng&)> randomize;
   std::string error;  // set by build() when the model lacks something
 
   int task_index(const std::string& instruction) const {
@@ -67,6 +69,7 @@ struct Scene {
         d->qpos[adr + 1] = m->key_qpos[key * m->nq + adr + 1] + dy;
       }
     }
+    if (randomize) randomize(m, d, rng);
     mj_forward(m, d);
   }
 };
@@ -105,6 +108,33 @@ inline bool on_object(const mjModel* m, const mjData* d, int a, int b, double ma
   return pa[2] > pb[2] && std::sqrt(dx * dx + dy * dy) < max_xy_m && touching(m, d, a, m->body_rootid[b]);
 }
 
+// Model ids by name for building a Scene: a missing name sets s.error (the first one wins).
+struct Lookup {
+  const mjModel* m;
+  Scene& s;
+  int id(mjtObj type, const char* kind, const std::string& n) {
+    int i = mj_name2id(m, type, n.c_str());
+    if (i < 0 && s.error.empty()) s.error = std::string(kind) + " '" + n + "'";
+    return i;
+  }
+  int body(const std::string& n) { return id(mjOBJ_BODY, "body", n); }
+  int site(const std::string& n) { return id(mjOBJ_SITE, "site", n); }
+  int joint_qadr(const std::string& n) {
+    int i = id(mjOBJ_JOINT, "joint", n);
+    return i < 0 ? 0 : m->jnt_qposadr[i];
+  }
+  // object_body, fixture_body (fixtures must be mocap bodies) and fixture_joint_qadr from the name lists
+  void resolve_lists() {
+    for (auto& o : s.objects) s.object_body.push_back(body(o));
+    for (auto& f : s.fixtures) {
+      int b = body(f);
+      if (b >= 0 && m->body_mocapid[b] < 0 && s.error.empty()) s.error = "fixture '" + f + "' is not a mocap body";
+      s.fixture_body.push_back(b);
+    }
+    for (auto& j : s.fixture_joints) s.fixture_joint_qadr.push_back(joint_qadr(j));
+  }
+};
+
 inline Scene libero_goal(const mjModel* m) {
   Scene s;
   s.name = "libero_goal";
@@ -115,28 +145,11 @@ inline Scene libero_goal(const mjModel* m) {
   for (const char* b : {"plate", "bowl", "wine_bottle", "cream_cheese", "cabinet", "stove", "wine_rack"})
     s.placements.push_back({b, 0.01, 0.01});
 
-  auto body = [&](const std::string& n) {
-    int id = mj_name2id(m, mjOBJ_BODY, n.c_str());
-    if (id < 0 && s.error.empty()) s.error = "body '" + n + "'";
-    return id;
-  };
-  auto site = [&](const std::string& n) {
-    int id = mj_name2id(m, mjOBJ_SITE, n.c_str());
-    if (id < 0 && s.error.empty()) s.error = "site '" + n + "'";
-    return id;
-  };
-  auto joint_qadr = [&](const std::string& n) {
-    int id = mj_name2id(m, mjOBJ_JOINT, n.c_str());
-    if (id < 0 && s.error.empty()) s.error = "joint '" + n + "'";
-    return id < 0 ? 0 : m->jnt_qposadr[id];
-  };
-  for (auto& o : s.objects) s.object_body.push_back(body(o));
-  for (auto& f : s.fixtures) {
-    int b = body(f);
-    if (b >= 0 && m->body_mocapid[b] < 0 && s.error.empty()) s.error = "fixture '" + f + "' is not a mocap body";
-    s.fixture_body.push_back(b);
-  }
-  for (auto& j : s.fixture_joints) s.fixture_joint_qadr.push_back(joint_qadr(j));
+  Lookup look{m, s};
+  auto body = [&](const std::string& n) { return look.body(n); };
+  auto site = [&](const std::string& n) { return look.site(n); };
+  auto joint_qadr = [&](const std::string& n) { return look.joint_qadr(n); };
+  look.resolve_lists();
   if (!s.error.empty()) return s;
 
   const int bowl = body("bowl"), plate = body("plate"), cheese = body("cream_cheese"), bottle = body("wine_bottle");

@@ -2,6 +2,7 @@
 //
 //   build/resteer-sim --envs 8 --threads 2 &          # lock-step physics, 8 envs
 //   build/resteer-sim --realtime-hz 20 --cameras agentview,wrist --camera-hz 10 &
+//   build/resteer-sim --scene droid_kitchen --cameras exterior_1_left,exterior_2_left,wrist --camera-hz 15 &
 //
 // Many environments of one scene per process, stepped by a thread pool.
 // Protocol (docs/messages.md): RESTEER_SIM_CMD resets/restores/closes envs,
@@ -10,6 +11,8 @@
 // observation per env and step, RESTEER_EVENT episode starts/ends and
 // rejected input, RESTEER_SIM_INFO a 1 Hz heartbeat. Bad input never changes
 // an env: it gets one stderr line and a REJECTED_INPUT event.
+// Scenes: libero_goal (LIBERO: 20 Hz, EEF_DELTA 7-D actions, OSC in osc.h) and droid_kitchen
+// (DROID: 15 Hz, JOINT_VELOCITY 8-D actions, joint-space PD in joint_velocity.h).
 #include <getopt.h>
 #include <fcntl.h>
 #include <sys/select.h>
@@ -26,6 +29,8 @@
 #include <stdexcept>
 #include <thread>
 
+#include "droid_kitchen.h"
+#include "joint_velocity.h"
 #include "libero_goal.h"
 #include "osc.h"
 #include "pool.h"
@@ -39,9 +44,21 @@
 #include "resteer/sim_info_t.hpp"
 
 static const char* kVersion = "resteer-sim 0.1.0";
-constexpr int kSubsteps = 25;           // 500 Hz physics / 20 Hz control
-constexpr double kControlHz = 20.0;
+constexpr double kMaxControlHz = 20.0;  // of all scenes (--camera-hz bound)
 constexpr int kMaxWarmupSteps = 1000;
+
+// A scene's control conventions.
+struct Control {
+  double hz;          // control steps per simulated second
+  int substeps;       // physics steps per control step
+  double timestep_s;  // physics step = 1 / (hz * substeps)
+  int8_t space;       // action_chunk_t.EEF_DELTA or JOINT_VELOCITY
+  int dim;            // values per action
+};
+// LIBERO: 20 Hz over 500 Hz physics, OSC_POSE 7-D (osc.h)
+constexpr Control kLiberoControl{20.0, 25, 0.002, resteer::action_chunk_t::EEF_DELTA, 7};
+// DROID: 15 Hz over 450 Hz physics, 7 joint velocities + gripper position (joint_velocity.h)
+constexpr Control kDroidControl{15.0, 30, 1.0 / 450.0, resteer::action_chunk_t::JOINT_VELOCITY, 8};
 
 using resteer::event_t;
 using resteer::sim_command_t;
@@ -60,14 +77,16 @@ static void usage(const char* prog) {
                "usage: %s [options]\n"
                "  option              default            meaning\n"
                "  --lcm-url URL       (LCM default)      LCM provider: udpm://..., memq://, file://...\n"
-               "  --scene NAME        libero_goal        scene to load from --scene-dir\n"
+               "  --scene NAME        libero_goal        scene to load from --scene-dir: libero_goal (20 Hz, EEF_DELTA x 7)\n"
+               "                                         or droid_kitchen (15 Hz, JOINT_VELOCITY x 8)\n"
                "  --scene-dir DIR     <exe>/../sim/scenes  where scene XML files live\n"
                "  --envs N            1                  environments in this process\n"
                "  --threads N         1                  physics threads (lock-step: plus the main thread for LCM)\n"
                "  --sim-id ID         sim-<host>-<pid>   id on the bus (observations, events, commands)\n"
                "  --realtime-hz HZ    0 (lock-step)      step on the wall clock; hold still when starved\n"
-               "  --cameras LIST      (none)             comma list of cameras to publish (agentview,wrist)\n"
-               "  --camera-hz HZ      0 (off)            camera rate in simulated time (<= 20)\n"
+               "  --cameras LIST      (none)             comma list of cameras to publish (libero_goal: agentview,wrist;\n"
+               "                                         droid_kitchen: exterior_1_left,exterior_2_left,wrist)\n"
+               "  --camera-hz HZ      0 (off)            camera rate in simulated time (<= the control rate)\n"
                "  --camera-size PX    128                square image size\n"
                "  --jpeg-quality Q    90                 JPEG quality; 0 publishes raw RGB\n"
                "  --info-hz HZ        1                  heartbeat rate (wall clock)\n"
@@ -87,7 +106,7 @@ static int64_t now_us() {
 static void mj_error_throw(const char* msg) { throw std::runtime_error(std::string("mujoco: ") + msg); }
 static void mj_warning_print(const char* msg) { std::fprintf(stderr, "resteer-sim: mujoco warning: %s\n", msg); }
 
-using Action = std::array<double, 7>;
+using Action = std::array<double, 8>;  // EEF_DELTA uses the first 7 values
 
 struct Pending {
   std::string text;
@@ -126,12 +145,23 @@ class Daemon {
     char err[1000] = "";
     m_ = mj_loadXML(path.c_str(), nullptr, err, sizeof err);
     if (!m_) return fail("cannot load scene '" + o_.scene + "' from " + path + ": " + err);
-    if (o_.scene != "libero_goal") return fail("unknown scene '" + o_.scene + "' (known: libero_goal)");
-    scene_ = scene::libero_goal(m_);
+    if (o_.scene == "libero_goal") {
+      scene_ = scene::libero_goal(m_);
+      ctl_ = kLiberoControl;
+    } else if (o_.scene == "droid_kitchen") {
+      scene_ = scene::droid_kitchen(m_);
+      ctl_ = kDroidControl;
+    } else {
+      return fail("unknown scene '" + o_.scene + "' (known: libero_goal, droid_kitchen)");
+    }
     if (!scene_.error.empty()) return fail("scene " + path + " lacks " + scene_.error);
     std::string missing = arm_.resolve(m_);
     if (!missing.empty()) return fail("scene " + path + " lacks " + missing);
-    if (std::fabs(m_->opt.timestep - 0.002) > 1e-12) return fail("scene timestep must be 0.002 s");
+    if (std::fabs(m_->opt.timestep - ctl_.timestep_s) > 1e-12)
+      return fail("scene timestep must be " + std::to_string(ctl_.timestep_s) + " s");
+    m_->opt.timestep = ctl_.timestep_s;  // exactly: control period = substeps x timestep
+    if (o_.camera_hz > ctl_.hz)
+      return fail("--camera-hz must be <= the control rate of scene " + o_.scene + " (" + std::to_string(ctl_.hz) + ")");
     for (const auto& c : split(o_.cameras)) {
       int id = mj_name2id(m_, mjOBJ_CAMERA, c.c_str());
       if (id < 0) return fail("unknown camera '" + c + "'");
@@ -342,6 +372,8 @@ class Daemon {
     }
     return out;
   }
+  bool joint_space() const { return ctl_.space == resteer::action_chunk_t::JOINT_VELOCITY; }
+  std::string space_name() const { return joint_space() ? "JOINT_VELOCITY (1)" : "EEF_DELTA (0)"; }
   bool fail(const std::string& msg) {
     std::fprintf(stderr, "error: %s\n", msg.c_str());
     return false;
@@ -372,20 +404,36 @@ class Daemon {
         e.queue.pop_front();
         e.stalled = false;
       } else {  // real-time starvation: hold the pose, keep the grip
-        a[6] = e.gripper_cmd;
+        if (joint_space())
+          a[7] = (e.gripper_cmd + 1) / 2;
+        else
+          a[6] = e.gripper_cmd;
         e.stalled = true;
       }
     }
-    e.gripper_cmd = a[6] > 0 ? 1.0 : -1.0;
+    if (joint_space())  // absolute position 0 open .. 1 closed, reported as -1 .. +1 (as the robot bridge)
+      e.gripper_cmd = 2 * std::min(std::max(a[7], 0.0), 1.0) - 1;
+    else
+      e.gripper_cmd = a[6] > 0 ? 1.0 : -1.0;
     e.last_action = a;
     mjData* d = e.d;
     try {
-      osc::Goal g;
-      for (int s = 0; s < kSubsteps; s++) {
-        mj_step1(m_, d);
-        if (s == 0) g = osc::make_goal(d, arm_, a.data());
-        osc::apply(m_, d, arm_, g, e.scratch);
-        mj_step2(m_, d);
+      if (joint_space()) {
+        jv::Goal g;
+        for (int s = 0; s < ctl_.substeps; s++) {
+          mj_step1(m_, d);
+          if (s == 0) g = jv::make_goal(d, arm_, a.data());
+          jv::apply(m_, d, arm_, g, s, ctl_.substeps, e.scratch);
+          mj_step2(m_, d);
+        }
+      } else {
+        osc::Goal g;
+        for (int s = 0; s < ctl_.substeps; s++) {
+          mj_step1(m_, d);
+          if (s == 0) g = osc::make_goal(d, arm_, a.data());
+          osc::apply(m_, d, arm_, g, e.scratch);
+          mj_step2(m_, d);
+        }
       }
       // positions and contacts of the new state for the observation and the predicates (the next
       // mj_step1 recomputes everything, so no full mj_forward is needed here)
@@ -539,7 +587,7 @@ class Daemon {
     o.task_index = e.task;
     o.instruction_step = e.instruction_step;
     o.queued_actions = int(e.queue.size());
-    std::copy(e.last_action.begin(), e.last_action.end(), o.last_action);
+    std::copy(e.last_action.begin(), e.last_action.begin() + 7, o.last_action);  // DROID: the 7 joint velocities
     o.n_joints = 7;
     o.joint_pos.resize(7);
     o.joint_vel.resize(7);
@@ -581,7 +629,7 @@ class Daemon {
 
   void publish_images(Env& e) {
     if (!renderer_.ready) return;
-    int every = std::max(1, int(std::lround(kControlHz / std::min(o_.camera_hz, kControlHz))));
+    int every = std::max(1, int(std::lround(ctl_.hz / std::min(o_.camera_hz, ctl_.hz))));
     if (e.step % every) return;
     for (auto& c : cams_) {
       resteer::image_t img;
@@ -801,17 +849,20 @@ class Daemon {
     std::lock_guard<std::mutex> g(env_mu_[e.id]);
     Kick kick_after{this, e};
     std::string bad;
-    if (a.action_space != resteer::action_chunk_t::EEF_DELTA)
-      bad = "action_space " + std::to_string(a.action_space) + " is not EEF_DELTA (0), the space of scene " + scene_.name;
-    else if (a.dim != 7 || a.horizon < 1 || int(a.actions.size()) != a.horizon)
-      bad = "chunk must be horizon x 7, got " + std::to_string(a.horizon) + " x " + std::to_string(a.dim);
+    const int dim = ctl_.dim;
+    if (a.action_space != ctl_.space)
+      bad = "action_space " + std::to_string(a.action_space) + " is not " + space_name() + ", the space of scene " +
+            scene_.name;
+    else if (a.dim != dim || a.horizon < 1 || int(a.actions.size()) != a.horizon)
+      bad = "chunk must be horizon x " + std::to_string(dim) + ", got " + std::to_string(a.horizon) + " x " +
+            std::to_string(a.dim);
     else if (a.n_execute < 1 || a.n_execute > a.horizon)
       bad = "n_execute " + std::to_string(a.n_execute) + " outside [1, " + std::to_string(a.horizon) + "]";
     else if (a.obs_step > e.step && a.episode_id == e.episode)
       bad = "chunk answers step " + std::to_string(a.obs_step) + " but env " + std::to_string(e.id) + " is at step " +
             std::to_string(e.step);
     for (int i = 0; bad.empty() && i < a.n_execute; i++)
-      for (int k = 0; k < 7; k++) {
+      for (int k = 0; k < dim; k++) {
         float v = a.actions[i][k];
         if (!std::isfinite(v) || v < -1.0f || v > 1.0f) {
           bad = "action " + std::to_string(i) + "[" + std::to_string(k) + "] = " + std::to_string(v) +
@@ -841,8 +892,8 @@ class Daemon {
       return;
     }
     for (int i = skip; i < a.n_execute; i++) {
-      Action act;
-      for (int k = 0; k < 7; k++) act[k] = a.actions[i][k];
+      Action act{};
+      for (int k = 0; k < dim; k++) act[k] = a.actions[i][k];
       e.queue.push_back(act);
     }
   }
@@ -892,10 +943,10 @@ class Daemon {
     s.version = kVersion;
     s.scene = scene_.name;
     s.mode = o_.realtime_hz > 0 ? sim_info_t::REALTIME : sim_info_t::LOCKSTEP;
-    s.control_hz = kControlHz;
-    s.substeps = kSubsteps;
+    s.control_hz = ctl_.hz;
+    s.substeps = ctl_.substeps;
     s.timestep_s = m_->opt.timestep;
-    s.action_space = resteer::action_chunk_t::EEF_DELTA;
+    s.action_space = ctl_.space;  // implies the action dim: EEF_DELTA 7, JOINT_VELOCITY 8
     s.n_tasks = int(scene_.tasks.size());
     for (auto& t : scene_.tasks) {
       s.task_names.push_back(t.name);
@@ -933,6 +984,7 @@ class Daemon {
   lcm::LCM& lcm_;
   mjModel* m_ = nullptr;
   scene::Scene scene_;
+  Control ctl_ = kLiberoControl;
   osc::Arm arm_;
   std::vector<Env> envs_;
   std::unique_ptr<Pool> pool_;
@@ -981,7 +1033,7 @@ int main(int argc, char** argv) {
       case 'i': o.sim_id = optarg; break;
       case 'r': o.realtime_hz = num("realtime-hz", optarg, 0, 1000); break;
       case 'c': o.cameras = optarg; break;
-      case 'C': o.camera_hz = num("camera-hz", optarg, 0, kControlHz); break;
+      case 'C': o.camera_hz = num("camera-hz", optarg, 0, kMaxControlHz); break;
       case 'S': o.camera_size = int(num("camera-size", optarg, 16, 2048)); break;
       case 'q': o.jpeg_quality = int(num("jpeg-quality", optarg, 0, 100)); break;
       case 'I': o.info_hz = num("info-hz", optarg, 0.01, 100); break;

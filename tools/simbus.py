@@ -212,8 +212,10 @@ class SimClient:
         a.utime = now_us()
         a.sim_id, a.env_id, a.episode_id, a.obs_step = o.sim_id, o.env_id, o.episode_id, o.step
         a.instruction = o.instruction
-        a.action_space = action_chunk_t.EEF_DELTA
-        acts = np.asarray(actions, dtype=np.float32).reshape(-1, 7)
+        # the sim's action space (sim info): EEF_DELTA 7 values per action, JOINT_VELOCITY 8
+        a.action_space = self.info.action_space if self.info is not None else action_chunk_t.EEF_DELTA
+        dim = 8 if a.action_space == action_chunk_t.JOINT_VELOCITY else 7
+        acts = np.asarray(actions, dtype=np.float32).reshape(-1, dim)
         a.horizon, a.dim = acts.shape
         a.actions = acts.tolist()
         a.n_execute = n_execute or a.horizon
