@@ -1,7 +1,8 @@
-"""Success rate of the scripted experts (tools/waypoints.py) through the real daemon.
+"""Success rate of the scripted experts (tools/waypoints.py, tools/waypoints_droid.py) through the real daemon.
 
     unshare --net sh -c 'ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec "$@"' \
-        sh .venv/bin/python bench/expert_success.py [--seeds 50] [--randomize] [--envs 8] [--threads 2]
+        sh .venv/bin/python bench/expert_success.py [--seeds 50] [--randomize] [--envs 8] [--threads 2] \
+        [--scene droid_kitchen]
 
 Starts build/resteer-sim on a private udpm port (run it inside `unshare --net` as above so the
 multicast stays in the namespace), drives all envs concurrently from this process: whenever an env's
@@ -27,7 +28,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tools"))
 sys.path.insert(0, str(ROOT / "build" / "lcmgen" / "python"))
-import waypoints  # noqa: E402
+from expert import SCRIPTS, hold_action  # noqa: E402
 from resteer import observation_t, sim_command_t  # noqa: E402
 from simbus import OBS, Bus, SimClient, obs_dict  # noqa: E402
 
@@ -42,15 +43,19 @@ class Args:
     step_limit: int = 300
     warmup_steps: int = 10
     settle_steps: int = 10
-    tasks: list = field(default_factory=lambda: list(waypoints.TASKS))
+    scene: str = "libero_goal"       # libero_goal | droid_kitchen
+    tasks: list = field(default_factory=list)   # task names (default: all of the scene's)
 
 
 def main(args: Args) -> dict:
+    waypoints = SCRIPTS[args.scene][0]
+    args.tasks = args.tasks or list(waypoints.TASKS)
     url = f"udpm://239.255.76.67:{args.port}?ttl=0"
     err = tempfile.TemporaryFile("w+")
     sim_id = "expert-bench"
     daemon = subprocess.Popen([str(ROOT / "build" / "resteer-sim"), "--envs", str(args.envs),
-                               "--threads", str(args.threads), "--lcm-url", url, "--sim-id", sim_id],
+                               "--threads", str(args.threads), "--lcm-url", url, "--sim-id", sim_id,
+                               "--scene", args.scene],
                               stdout=subprocess.DEVNULL, stderr=err)
     try:
         bus = Bus(url)
@@ -107,7 +112,7 @@ def main(args: Args) -> dict:
                 if j["settle"] == 0:
                     return finish(e, o)
                 j["settle"] -= 1
-                a = [0, 0, 0, 0, 0, 0, o.gripper_command]
+                a = hold_action(args.scene, o.gripper_command)
             a = np.clip(np.asarray(a, float), -1, 1)
             j["sent"] = (o, a)
             sim.send_chunk(o, [a], 1)
@@ -134,7 +139,7 @@ def main(args: Args) -> dict:
         if daemon.poll() is None:
             daemon.kill()
         daemon.wait()
-    print(f"| task | successes/{args.seeds} | mean steps |")
+    print(f"| task ({args.scene}) | successes/{args.seeds} | mean steps |")
     print("|---|---|---|")
     for t in args.tasks:
         r = list(res[t].values())
@@ -151,8 +156,9 @@ def parse(argv=None) -> Args:
     p.add_argument("--randomize", action="store_true")
     p.add_argument("--port", type=int, default=d.port)
     p.add_argument("--tasks", default="", help="comma list (default: all)")
+    p.add_argument("--scene", default=d.scene, choices=sorted(SCRIPTS))
     a = p.parse_args(argv)
-    return Args(seeds=a.seeds, envs=a.envs, threads=a.threads, randomize=a.randomize, port=a.port,
+    return Args(seeds=a.seeds, envs=a.envs, threads=a.threads, randomize=a.randomize, port=a.port, scene=a.scene,
                 **({"tasks": a.tasks.split(",")} if a.tasks else {}))
 
 

@@ -2,7 +2,7 @@
 joint-velocity tracking (0.2 rad x action per step), the absolute gripper position, rejected bad
 actions, no predicate true after reset, determinism across thread counts, and each of the 4 tasks
 made true through the JOINT_VELOCITY action interface only, by Jacobian-based (resolved-rate)
-waypoint scripts on the measured joints (Panda kinematics from tools/robot_bridge.py).
+waypoint scripts on the measured joints (Panda kinematics from tools/panda.py).
 
     unshare --net sh -c 'ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec "$@"' sh \
         .venv/bin/python -m pytest -q tests/test_droid_kitchen.py
@@ -17,7 +17,7 @@ from conftest import SIM, bus_url, client, sim_daemon
 from PIL import Image
 
 from resteer import action_chunk_t, event_t, image_t
-from robot_bridge import RESET_JOINTS_RAD, panda_fk
+from panda import RESET_JOINTS_RAD, panda_fk
 from simbus import ACTION, now_us
 
 SCENE = ("--scene", "droid_kitchen")

@@ -5,8 +5,10 @@
     .venv/bin/python tools/demo.py --lcm-url '' ...          # e.g. the collector, the evaluator
 
 For every env whose observation has no queued actions, it looks up the waypoint
-script of the instruction in force (tools/waypoints.py), computes one action
-closed-loop from the measured poses, and publishes a chunk of one action. A new
+script of the instruction in force for the observation's scene (libero_goal:
+tools/waypoints.py, EEF_DELTA actions; droid_kitchen: tools/waypoints_droid.py,
+JOINT_VELOCITY actions), computes one action closed-loop from the measured poses,
+and publishes a chunk of one action. A new
 instruction (a switch) restarts the script from the current state, so the expert
 also steers. With --randomize each episode draws its own approach offsets, speeds
 and action noise from (seed, layout seed, task, switch step): same seeds, same demos.
@@ -20,11 +22,22 @@ from dataclasses import dataclass
 import numpy as np
 
 import waypoints
+import waypoints_droid
 from simbus import ACTION, OBS, Bus, now_us, obs_dict
 
 from resteer import action_chunk_t, observation_t
 
-BY_INSTRUCTION = {text: name for name, text in waypoints.TASKS.items()}
+# scene -> (script module, action space, action dim)
+SCRIPTS = {"libero_goal": (waypoints, action_chunk_t.EEF_DELTA, 7),
+           "droid_kitchen": (waypoints_droid, action_chunk_t.JOINT_VELOCITY, 8)}
+BY_INSTRUCTION = {scene: {text: name for name, text in mod.TASKS.items()} for scene, (mod, _, _) in SCRIPTS.items()}
+
+
+def hold_action(scene: str, gripper_command: float) -> list:
+    """Zero motion, the gripper as last commanded (gripper_command: the observation's, -1 open .. +1 closed)."""
+    if SCRIPTS[scene][2] == 8:            # DROID: absolute gripper position 0 open .. 1 closed
+        return [0.0] * 7 + [(gripper_command + 1) / 2]
+    return [0.0] * 6 + [gripper_command]
 
 
 @dataclass
@@ -66,20 +79,22 @@ class Expert:
         last = self.answered.get((o.sim_id, o.env_id))
         if last and last[0] == mark:  # a re-published observation: the same answer again
             return last[1]
-        name = BY_INSTRUCTION.get(o.instruction)
+        scene = o.scene if o.scene in SCRIPTS else "libero_goal"
+        module, space, dim = SCRIPTS[scene]
+        name = BY_INSTRUCTION[scene].get(o.instruction)
         if name is None:
             if (o.sim_id, o.env_id, o.episode_id) not in self.refused:
                 self.refused.add((o.sim_id, o.env_id, o.episode_id))
-                print(f"error: expert: no script for instruction '{o.instruction}' "
-                      f"(env {o.sim_id}/{o.env_id}); known: {', '.join(BY_INSTRUCTION)}", file=sys.stderr)
+                print(f"error: expert: no {scene} script for instruction '{o.instruction}' "
+                      f"(env {o.sim_id}/{o.env_id}); known: {', '.join(BY_INSTRUCTION[scene])}", file=sys.stderr)
             return None
-        a = np.clip(waypoints.action(name, obs_dict(o), self._state(o)), -1, 1)
+        a = np.clip(module.action(name, obs_dict(o), self._state(o)), -1, 1)
         c = action_chunk_t()
         c.utime = now_us()
         c.sim_id, c.env_id, c.episode_id, c.obs_step = o.sim_id, o.env_id, o.episode_id, o.step
         c.instruction = o.instruction
-        c.action_space = action_chunk_t.EEF_DELTA
-        c.horizon, c.dim, c.n_execute = 1, 7, 1
+        c.action_space = space
+        c.horizon, c.dim, c.n_execute = 1, dim, 1
         c.actions = [[float(v) for v in a]]
         self.answered[(o.sim_id, o.env_id)] = (mark, c)
         return c

@@ -33,6 +33,7 @@ import numpy as np
 
 from cli import UserError
 from openpi_backend import MAX_OPENING_M
+from panda import PANDA_Q_MAX_RAD, PANDA_Q_MIN_RAD, RESET_JOINTS_RAD, panda_fk, quat_wxyz
 from resteer import (action_chunk_t, event_t, image_t, instruction_t, observation_t, physics_state_t,
                      sim_command_t, sim_info_t)
 from simbus import ACTION, EVENT, IMAGE_PREFIX, INSTRUCTION, OBS, SIM_CMD, SIM_INFO, Bus, now_us
@@ -40,12 +41,6 @@ from simbus import ACTION, EVENT, IMAGE_PREFIX, INSTRUCTION, OBS, SIM_CMD, SIM_I
 CONTROL_HZ = 15                   # DROID's control rate
 JOINT_DELTA_PER_STEP_RAD = 0.2    # action 1.0 = 0.2 rad per step (DROID's max_joint_delta)
 ACTION_DIM = 8                    # 7 joint velocities + gripper position
-RESET_JOINTS_RAD = np.array([0, -math.pi / 5, 0, -4 * math.pi / 5, 0, 3 * math.pi / 5, 0])
-# Franka Panda / FR3: modified DH (a_{i-1} m, d_i m, alpha_{i-1} rad), joints 1-7 then the flange
-PANDA_DH = [(0, 0.333, 0), (0, 0, -math.pi / 2), (0, 0.316, math.pi / 2), (0.0825, 0, math.pi / 2),
-            (-0.0825, 0.384, -math.pi / 2), (0, 0, math.pi / 2), (0.088, 0, math.pi / 2), (0, 0.107, 0)]
-PANDA_Q_MIN_RAD = np.array([-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973])
-PANDA_Q_MAX_RAD = np.array([2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973])
 JOINT_MARGIN_RAD = 0.05           # refuse motion within this of a joint limit (further outward)
 # the paper's four real-world tasks (DESIGN.md, droid_kitchen)
 DEFAULT_TASKS = ["close the oven", "put the tea bag in the drawer", "put the white bowl on the shelf",
@@ -72,27 +67,6 @@ class Args:
     binarize_gripper: bool = True  # gripper target > 0.5 -> 1 (closed) else 0, as openpi's DROID example does
     run_s: float = 0.0             # exit after this many seconds (0 = until killed or SHUTDOWN)
     verbose: bool = False          # print stale (late) chunks on stderr
-
-
-def panda_fk(q, tool_offset_m: float = 0.0) -> np.ndarray:
-    """4x4 pose of the tool point (flange + tool_offset_m along its z) in the robot base frame."""
-    T = np.eye(4)
-    for i, (a, d, alpha) in enumerate(PANDA_DH):
-        th = q[i] if i < 7 else 0.0
-        d = d + tool_offset_m if i == 7 else d
-        ca, sa, ct, st = math.cos(alpha), math.sin(alpha), math.cos(th), math.sin(th)
-        T = T @ np.array([[ct, -st, 0, a], [st * ca, ct * ca, -sa, -sa * d], [st * sa, ct * sa, ca, ca * d],
-                          [0, 0, 0, 1]])
-    return T
-
-
-def quat_wxyz(R) -> np.ndarray:
-    """Unit quaternion (w, x, y, z, w >= 0) of a rotation matrix."""
-    w = math.sqrt(max(0.0, 1 + R[0, 0] + R[1, 1] + R[2, 2])) / 2
-    x = math.copysign(math.sqrt(max(0.0, 1 + R[0, 0] - R[1, 1] - R[2, 2])) / 2, R[2, 1] - R[1, 2])
-    y = math.copysign(math.sqrt(max(0.0, 1 - R[0, 0] + R[1, 1] - R[2, 2])) / 2, R[0, 2] - R[2, 0])
-    z = math.copysign(math.sqrt(max(0.0, 1 - R[0, 0] - R[1, 1] + R[2, 2])) / 2, R[1, 0] - R[0, 1])
-    return np.array([w, x, y, z]) / math.sqrt(w * w + x * x + y * y + z * z)
 
 
 def euler_xyz_matrix(rpy) -> np.ndarray:

@@ -88,7 +88,7 @@ def obs_dict(o) -> dict:
     """The observation fields a scripted driver needs, as numpy (world frame)."""
     return {
         "eef_pos": np.array(o.eef_pos), "eef_quat": np.array(o.eef_quat),
-        "gripper_opening_m": o.gripper_opening_m,
+        "joint_pos": np.array(o.joint_pos), "gripper_opening_m": o.gripper_opening_m,
         "objects": {n: np.array(p) for n, p in zip(o.object_names, o.object_pose)},
         "fixtures": {n: np.array(p[:3]) for n, p in zip(o.fixture_names, o.fixture_pose)},
         "joints": dict(zip(o.fixture_joint_names, o.fixture_joint_pos)),
