@@ -15,6 +15,7 @@ table on stdout.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import sys
 from dataclasses import asdict, dataclass
@@ -118,8 +119,9 @@ def main(args: Args) -> dict:
         d = out / f"cmi_{label}"
         if not (d / "cmi_summary.json").exists():
             print(f"cmi_vs_steerability: CMI of {label} ({ckpt})", file=sys.stderr)
-            cmi.main(cmi.Args(log=str(states), checkpoint=str(ckpt), steps=args.steps, samples=args.samples,
-                              threads=args.threads, out=str(d), plots=False))
+            with contextlib.redirect_stdout(sys.stderr):   # stdout carries this tool's table only
+                cmi.main(cmi.Args(log=str(states), checkpoint=str(ckpt), steps=args.steps, samples=args.samples,
+                                  threads=args.threads, out=str(d), plots=False))
         c = json.loads((d / "cmi_summary.json").read_text())["overall"]["cmi_normalized"]
         score, se = s["steerability_score"], s["steerability_score_se"]
         k0 = s["score_by_switch_step"].get("0")
