@@ -6,7 +6,8 @@ Observation -> `features()` (one function for dataset frames and live observatio
 eef_pos 3, eef_quat 4 (w >= 0), gripper_opening_m 1, gripper_command 1, object_pose n_obj x 7
 (quaternions w >= 0), fixture positions n_fix x 3, fixture_joint_pos n_fj, object and fixture
 positions relative to the eef -> 71 values for libero_goal (+ 7 optional joint velocities, off by
-default in training); normalised with
+default in training); a joint-velocity policy (droid_kitchen, 8-D actions, cfg.joint_pos) also
+observes the 7 arm joint positions (appended after those, before the optional ones); normalised with
 the checkpoint's mean/std (std floored at STD_FLOOR) and clipped to +-CLIP.
 Action head: flow matching as in pi0. x0 ~ N(0, I) over a 10 x 7 chunk, x_t = (1-t) x0 + t x1,
 the network predicts the velocity x1 - x0; sampling integrates it from t=0 to 1 with 10 Euler
@@ -55,7 +56,8 @@ class UnknownInstruction(ValueError):
 class ModelConfig:
     obs_dim: int = 71        # feature vector length (features())
     horizon: int = 10        # actions per chunk
-    action_dim: int = 7      # OSC_POSE action size
+    action_dim: int = 7      # OSC_POSE action size (8: DROID joint velocities + gripper position)
+    joint_pos: bool = False  # the features include the arm joint positions (joint-velocity policies)
     hidden: int = 256        # width of the velocity MLP
     layers: int = 3          # hidden layers of the velocity MLP (each FiLM-modulated)
     obs_hidden: int = 256    # width of the observation encoder
@@ -76,21 +78,22 @@ FEATURE_KEYS = ("eef_pos", "eef_quat", "gripper_opening_m", "gripper_command", "
 OPTIONAL_KEYS = ("joint_vel",)   # appended after the base features when present (and non-empty)
 
 
-def features(obs: dict, optional: bool = True) -> np.ndarray:
+def features(obs: dict, optional: bool = True, joint_pos: bool = False) -> np.ndarray:
     """(B, D) float32 features from a dict of arrays with a leading batch axis (or none).
 
     Keys: eef_pos (B,3), eef_quat (B,4 wxyz), gripper_opening_m (B,), gripper_command (B,) (the last
     gripper command, -1 open / +1 close), object_pose (B,n,7), fixture_pose (B,m,7), fixture_joint_pos
-    (B,k). Besides the absolute values, object and fixture positions relative to the end-effector are
+    (B,k); with `joint_pos` also joint_pos (B, 7), rad. Besides the absolute values, object and fixture positions relative to the end-effector are
     included (what a reaching motion depends on). With `optional` the arm joint velocities
     (joint_vel (B, 7), rad/s: how fast the expert is moving, which a single pose does not show) are
     appended at the end when the dict has them; a policy trained without them ignores the trailing
     columns (FlowPolicy.normalize). Raises ValueError on missing keys, inconsistent
     shapes or non-finite values (naming the field and the first bad row)."""
-    missing = [k for k in FEATURE_KEYS if k not in obs]
+    base = FEATURE_KEYS + (("joint_pos",) if joint_pos else ())
+    missing = [k for k in base if k not in obs]
     if missing:
         raise ValueError(f"observation lacks {', '.join(missing)}")
-    keys = FEATURE_KEYS + tuple(k for k in OPTIONAL_KEYS
+    keys = base + tuple(k for k in OPTIONAL_KEYS
                                 if optional and k in obs and np.asarray(obs[k]).size > 0)
     a = {k: np.asarray(obs[k], np.float64) for k in keys}
     if a["eef_pos"].ndim == 1:                       # a single observation
@@ -111,7 +114,7 @@ def features(obs: dict, optional: bool = True) -> np.ndarray:
              a["gripper_opening_m"].reshape(b, 1), a["gripper_command"].reshape(b, 1), obj.reshape(b, -1),
              fix.reshape(b, -1), a["fixture_joint_pos"].reshape(b, -1),
              (obj[..., :3] - eef).reshape(b, -1), (fix - eef).reshape(b, -1)]
-    parts += [a[k].reshape(b, -1) for k in keys[len(FEATURE_KEYS):]]
+    parts += [a[k].reshape(b, -1) for k in keys[len(FEATURE_KEYS):]]   # joint_pos, then the optional
     return np.concatenate(parts, axis=1).astype(np.float32)
 
 
@@ -123,7 +126,7 @@ def obs_batch(msgs) -> dict:
             "object_pose": [m.object_pose for m in msgs],
             "fixture_pose": [m.fixture_pose for m in msgs],
             "fixture_joint_pos": [m.fixture_joint_pos for m in msgs],
-            "joint_vel": [m.joint_vel for m in msgs]}
+            "joint_pos": [m.joint_pos for m in msgs], "joint_vel": [m.joint_vel for m in msgs]}
 
 
 def words(text: str) -> list[str]:

@@ -12,7 +12,7 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import ROOT, client, sim_daemon
+from conftest import ROOT, bus_url, client, sim_daemon
 
 import waypoints_droid
 from expert import Expert
@@ -116,3 +116,36 @@ def test_chained_sequence_by_schedule_makes_the_4_predicates_true_in_order(url, 
     for f, j in zip(fired, range(3)):    # each switch at (or 1-2 steps after) the step the predicate held
         assert f["trigger_step"] == first[j] and 0 <= f["step"] - first[j] <= 2, (f, first)
     print("chain:", first, [f["step"] for f in fired], o.step)
+
+
+def test_droid_demos_to_dataset_to_policy_with_8d_actions(tmp_path):
+    """collect_demos --scene droid_kitchen -> log_to_dataset (7 joint velocities + gripper position) ->
+    train_bc (action_dim 8, joint positions observed) -> serve_policy's backend answers JOINT_VELOCITY."""
+    import dataset
+    from serve_policy import LocalBackend
+    py, tools = sys.executable, ROOT / "tools"
+    r = subprocess.run([py, str(tools / "collect_demos.py"), "--scene", "droid_kitchen", "--per-task", "1",
+                        "--envs", "4", "--threads", "1", "--out", str(tmp_path / "demos")],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and r.stdout.count("| 1 | 1 | - |") == 4, r.stdout + r.stderr
+    subprocess.run([py, str(tools / "log_to_dataset.py"), str(tmp_path / "demos"), "--out",
+                    str(tmp_path / "d.rsd.zst")], check=True, capture_output=True, timeout=60)
+    a, meta = dataset.load(str(tmp_path / "d.rsd.zst"))
+    assert a["action"].shape[1] == 8 and set(np.unique(a["action"][:, 7])) == {0.0, 1.0}
+    assert np.abs(a["action"][:, :7]).max() <= 1 and np.abs(a["action"][:, :7]).max() > 0.3
+    first = a["episode"] == a["episode"][0]                      # the first frames' joints follow the actions
+    dq = np.diff(a["joint_pos"][first], axis=0) / 0.2
+    assert np.abs(dq - a["action"][first][:-1, :7]).mean() < 0.05
+    subprocess.run([py, str(tools / "train_bc.py"), "--data", str(tmp_path / "d.rsd.zst"), "--out",
+                    str(tmp_path / "ckpt"), "--steps", "30", "--no-progress"], check=True, capture_output=True,
+                   timeout=120)
+    backend = LocalBackend(str(tmp_path / "ckpt" / "policy"), threads=1)
+    assert backend.model.cfg.action_dim == 8 and backend.model.cfg.joint_pos
+    assert backend.action_space == action_chunk_t.JOINT_VELOCITY
+    with sim_daemon(url := bus_url(), *SCENE):
+        sim = client(url)
+        o = sim.reset(0, seed=3, instruction=TASKS[1])
+        c = backend.chunks([o], [0])
+        assert c.shape == (1, 10, 8) and np.abs(c).max() <= 1
+        o2 = sim.act(o, c[0], 5)                                 # the sim accepts it
+        assert o2.step == 5 and np.abs(np.array(o2.joint_pos) - o.joint_pos).max() > 1e-4

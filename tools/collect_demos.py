@@ -1,6 +1,7 @@
 """Collect scripted demonstrations as one zstd-compressed LCM log per episode.
 
     .venv/bin/python tools/collect_demos.py --per-task 50 --out data/demos
+    .venv/bin/python tools/collect_demos.py --scene droid_kitchen --per-task 50 --out data/droid_demos
     .venv/bin/python tools/log_to_dataset.py data/demos --out data/demos.rsd.zst
 
 Starts a private sim daemon (--envs, --threads), or uses a running one (--lcm-url,
@@ -22,9 +23,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import lcmlog
-import waypoints
 from cli import UserError
-from expert import Expert
+from expert import SCRIPTS, Expert
 from simbus import ACTION, EVENT, OBS, SIM_CMD, SIM_INFO, Bus, SimClient, now_us
 
 from resteer import event_t, observation_t, sim_command_t
@@ -37,7 +37,8 @@ FORMAT_VERSION = 1
 class Args:
     out: str = "data/demos"      # output directory (per-task folders + manifest.json)
     per_task: int = 50           # episodes (distinct layout seeds) per task
-    tasks: str = "all"           # comma list of task names (waypoints.TASKS), or "all"
+    tasks: str = "all"           # comma list of task names (the scene's expert TASKS), or "all"
+    scene: str = "libero_goal"   # scene of the private daemon: libero_goal | droid_kitchen
     seed_base: int = 0           # layout seeds of task t: seed_base + 1000 * t + k
     randomize: bool = True       # per-episode approach offsets, speeds and action noise
     expert_seed: int = 0         # seed of the expert's randomization
@@ -54,7 +55,8 @@ def load_manifest(path: Path, config: dict) -> dict:
     if not path.exists():
         return {"format": "resteer-demos", "format_version": FORMAT_VERSION, "config": config, "episodes": {}}
     m = json.loads(path.read_text())
-    keep = ("per_task", "tasks", "seed_base", "randomize", "expert_seed", "step_limit", "warmup_steps")
+    keep = ("per_task", "tasks", "scene", "seed_base", "randomize", "expert_seed", "step_limit", "warmup_steps")
+    m["config"].setdefault("scene", "libero_goal")     # manifests from before droid_kitchen
     old = {k: m["config"].get(k) for k in keep}
     if old != {k: config[k] for k in keep}:
         raise UserError(f"{path} was made with other settings {old}; use another --out")
@@ -62,15 +64,18 @@ def load_manifest(path: Path, config: dict) -> dict:
 
 
 def main(args: Args) -> int:
-    names = list(waypoints.TASKS) if args.tasks == "all" else args.tasks.split(",")
+    if args.scene not in SCRIPTS:
+        raise UserError(f"unknown scene '{args.scene}' (known: {', '.join(SCRIPTS)})")
+    all_tasks = SCRIPTS[args.scene][0].TASKS
+    names = list(all_tasks) if args.tasks == "all" else args.tasks.split(",")
     for n in names:
-        if n not in waypoints.TASKS:
-            raise UserError(f"unknown task '{n}' (known: {', '.join(waypoints.TASKS)})")
+        if n not in all_tasks:
+            raise UserError(f"unknown task '{n}' (known: {', '.join(all_tasks)})")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     config = asdict(args)
     manifest = load_manifest(out / "manifest.json", config)
-    task_ids = {n: i for i, n in enumerate(waypoints.TASKS)}
+    task_ids = {n: i for i, n in enumerate(all_tasks)}
     jobs = [(n, args.seed_base + 1000 * task_ids[n] + k) for n in names for k in range(args.per_task)]
     todo = [j for j in jobs if str(j[1]) not in manifest["episodes"]]
     proc = None
@@ -78,9 +83,9 @@ def main(args: Args) -> int:
     if not url:
         url = f"udpm://239.255.76.67:{7100 + os.getpid() % 800}?ttl=0"
         proc = subprocess.Popen([str(ROOT / "build" / "resteer-sim"), "--lcm-url", url, "--sim-id", args.sim_id,
-                                 "--envs", str(args.envs), "--threads", str(args.threads)])
+                                 "--envs", str(args.envs), "--threads", str(args.threads), "--scene", args.scene])
     try:
-        run_jobs(args, url, todo, manifest, out, len(jobs))
+        run_jobs(args, url, todo, manifest, out, len(jobs), all_tasks)
     finally:
         if proc:
             proc.terminate()
@@ -89,7 +94,7 @@ def main(args: Args) -> int:
     return 0
 
 
-def run_jobs(args: Args, url: str, todo: list, manifest: dict, out: Path, total: int) -> None:
+def run_jobs(args: Args, url: str, todo: list, manifest: dict, out: Path, total: int, all_tasks: dict) -> None:
     bus = Bus(url)
     sim = SimClient(bus, args.sim_id, timeout_s=args.timeout_s)
     info = sim.wait_info()
@@ -102,7 +107,7 @@ def run_jobs(args: Args, url: str, todo: list, manifest: dict, out: Path, total:
 
     def start(env: int) -> None:
         task, seed = todo.pop(0)
-        text = waypoints.TASKS[task]
+        text = all_tasks[task]
         c = sim_command_t()
         c.utime, c.sim_id, c.env_id, c.request_id = now_us(), args.sim_id, env, seed
         c.command, c.episode_id, c.layout_seed, c.instruction = sim_command_t.RESET, seed, seed, text

@@ -9,7 +9,8 @@ messages are counted and reported. Observations are grouped into episodes by (lo
 sim_id, env_id, episode_id); an episode is complete once an observation with episode_over
 or its EPISODE_END event is seen. Incomplete episodes (e.g. a truncated log) are dropped,
 one stderr line each, and listed in meta["dropped"]. Frame s is observation s paired with
-the action executed next (observation s+1's last_action). Formats and labels: docs/data.md.
+the action executed next (observation s+1's last_action; droid_kitchen: its 7 joint velocities
+plus the gripper position (gripper_command + 1) / 2, 8 values). Formats and labels: docs/data.md.
 stdout: the path written; stderr: warnings, dropped episodes, a summary line.
 """
 from __future__ import annotations
@@ -30,6 +31,7 @@ from resteer import event_t, observation_t, sim_info_t  # noqa: E402
 SOURCES = ("demo", "steergen", "srbc")          # frame/episode `source` codes 0, 1, 2
 CONVERTER_VERSION = 1
 DECODE = {"RESTEER_OBS": observation_t, "RESTEER_EVENT": event_t, "RESTEER_SIM_INFO": sim_info_t}
+JOINT_VELOCITY_SCENES = ("droid_kitchen", "droid_real")   # 8-D actions: 7 joint velocities + gripper 0..1
 STATE = ("time_s", "qpos", "qvel", "qacc_warmstart", "ctrl", "act", "mocap_pos", "mocap_quat")
 
 
@@ -165,7 +167,10 @@ def episode_arrays(ep: Episode, source: int) -> tuple[dict, dict]:
         return np.array([getattr(o, name) for o in fr], np.float32).reshape(n, *shape)
 
     action = np.array([o.last_action for o in nxt], np.float32).reshape(n, 7)
-    closed = action[:, 6] > 0
+    if fr[0].scene in JOINT_VELOCITY_SCENES:   # last_action holds the joint velocities; the gripper position
+        grip = (np.array([o.gripper_command for o in nxt], np.float32) + 1) / 2   # from its -1..1 command
+        action = np.c_[action, grip]
+    closed = action[:, -1] > (0.5 if action.shape[1] == 8 else 0)
     stage = np.zeros(n, np.int8)
     if closed.any():
         c = int(np.argmax(closed))

@@ -114,7 +114,8 @@ def chunk_index(episode: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarr
 
 
 def load_data(specs, horizon: int, joint_vel: bool = False):
-    """Concatenated training arrays of all datasets plus per-dataset info."""
+    """Concatenated training arrays of all datasets plus per-dataset info. Datasets of 8-D
+    (joint-velocity) actions also get the joint positions as features (ModelConfig.joint_pos)."""
     feats, acts, cidx, pads, texts, frame_text, infos = [], [], [], [], [], [], []
     off = 0
     for path, w in specs:
@@ -128,7 +129,7 @@ def load_data(specs, horizon: int, joint_vel: bool = False):
         if tid.min() < 0 or tid.max() >= len(tasks) or not all(tasks[t] for t in np.unique(tid)):
             raise cli.UserError(f"{path}: frames with a task id without an instruction")
         try:
-            f = pm.features(a, optional=joint_vel)
+            f = pm.features(a, optional=joint_vel, joint_pos=a["action"].shape[1] == 8)
             ci, pad = chunk_index(a["episode"], horizon)
         except ValueError as e:
             raise cli.UserError(f"{path}: {e}") from None
@@ -143,9 +144,9 @@ def load_data(specs, horizon: int, joint_vel: bool = False):
         infos.append({"path": path, "sha256": digest, "frames": len(f), "weight": w,
                       "episodes": int(len(np.unique(a["episode"])))})
         off += len(f)
-    if len({x.shape[1] for x in feats}) > 1:
-        raise cli.UserError("datasets have different observation layouts (feature sizes "
-                            f"{[x.shape[1] for x in feats]})")
+    if len({x.shape[1] for x in feats}) > 1 or len({x.shape[1] for x in acts}) > 1:
+        raise cli.UserError("datasets have different observation or action layouts (feature sizes "
+                            f"{[x.shape[1] for x in feats]}, action sizes {[x.shape[1] for x in acts]})")
     cat = np.concatenate
     return cat(feats), cat(acts), cat(cidx), cat(pads), texts, cat(frame_text), infos
 
@@ -241,6 +242,7 @@ def main(a: Args) -> int:
     mean = (wf * feats).sum(0) / wf.sum()
     std = np.sqrt((wf * (feats - mean) ** 2).sum(0) / wf.sum())
     cfg0.obs_dim = feats.shape[1]
+    cfg0.action_dim, cfg0.joint_pos = acts.shape[1], acts.shape[1] == 8
     if a.act_norm:       # per-dimension action stats of the training mix
         amean = (wf * acts).sum(0) / wf.sum()
         astd = np.sqrt((wf * (acts - amean) ** 2).sum(0) / wf.sum())
@@ -256,7 +258,8 @@ def main(a: Args) -> int:
                              "step": base.info.get("step")}
         except (OSError, pm.CheckpointError) as e:
             raise cli.UserError(f"--init: {e}") from None
-        if base.cfg.obs_dim != feats.shape[1] or (base.cfg.hidden, base.cfg.layers) != (a.hidden, a.layers):
+        if base.cfg.obs_dim != feats.shape[1] or base.cfg.action_dim != acts.shape[1] or \
+                (base.cfg.hidden, base.cfg.layers) != (a.hidden, a.layers):
             raise cli.UserError(f"--init {a.init}: obs_dim {base.cfg.obs_dim}, hidden {base.cfg.hidden}, "
                                 f"layers {base.cfg.layers} do not match this run ({feats.shape[1]}, "
                                 f"{a.hidden}, {a.layers})")
@@ -313,7 +316,7 @@ def main(a: Args) -> int:
             idx = sampler(rng, a.batch)
             x1 = acts[cidx[idx]]
             if a.pad == "hold":
-                x1[..., :6][pads[idx]] = 0.0
+                x1[..., :cfg0.action_dim - 1][pads[idx]] = 0.0      # zero motion, gripper kept
             x1 = pol.normalize_actions(torch.from_numpy(x1.reshape(a.batch, hz)))
             x0 = torch.from_numpy(rng.standard_normal((a.batch, hz), np.float32))
             t = (0.999 * (1 - rng.beta(1.5, 1.0, a.batch)) if a.t_dist == "beta"
