@@ -23,7 +23,7 @@ import numpy as np
 
 import waypoints
 import waypoints_droid
-from simbus import ACTION, OBS, Bus, now_us, obs_dict
+from simbus import ACTION, OBS, Bus, answers, now_us, obs_dict
 
 from resteer import action_chunk_t, observation_t
 
@@ -47,6 +47,7 @@ class Args:
     randomize: bool = False    # vary approach offsets, speeds and add action noise per episode
     seed: int = 0              # expert seed (mixed with each episode's layout seed)
     run_s: float = 0.0         # exit after this many seconds (0 = run until killed)
+    answer: str = "all"        # all | initial (only under the reset's instruction) | switched (only after a switch): share envs with a policy process
 
 
 class Expert:
@@ -106,13 +107,14 @@ class Expert:
 
 
 def main(args: Args) -> int:
+    answers(args.answer, None)
     bus = Bus(args.lcm_url)
     expert = Expert(args.randomize, args.seed)
     n = 0
 
     def on_obs(ch, o):
         nonlocal n
-        if args.sim_id and o.sim_id != args.sim_id:
+        if args.sim_id and o.sim_id != args.sim_id or not answers(args.answer, o):
             return
         c = expert.chunk_for(o)
         if c is not None:

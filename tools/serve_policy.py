@@ -28,7 +28,8 @@ import numpy as np
 
 from cli import UserError
 from openpi_backend import Unavailable
-from simbus import ACTION, EVENT, IMAGE_PREFIX, OBS, SAMPLE_REPLY, SAMPLE_REQUEST, Bus, now_us, peek_observation
+from simbus import (ACTION, EVENT, IMAGE_PREFIX, OBS, SAMPLE_REPLY, SAMPLE_REQUEST, Bus, answers, now_us,
+                    peek_observation)
 
 from resteer import (action_chunk_t, action_sample_reply_t, action_sample_request_t, event_t,
                      image_t, observation_t)
@@ -51,6 +52,7 @@ class Args:
     threads: int = 1               # torch threads
     noise_scale: float = 0.5       # scale of the flow's initial noise for rollout chunks (< 1 = closer to the mode; 0.5 measured best, docs/performance.md); sample replies (CMI) always use 1
     run_s: float = 0.0             # exit after this many seconds (0 = until killed)
+    answer: str = "all"            # all | initial (only under the reset's instruction) | switched (only after a switch): share envs with another responder, e.g. tools/expert.py --answer switched
     gather_ms: float = 0.0         # wait up to this long after an observation for others to batch with (lock-step evaluation: more rows per call, less CPU; 0 = answer at once, for real time)
 
 
@@ -157,7 +159,7 @@ class Server:
     def on_obs(self, ch, o) -> None:
         if self.args.sim_id and o.sim_id != self.args.sim_id:
             return
-        if o.queued_actions or o.episode_over:   # the env moved on: nothing to answer
+        if o.queued_actions or o.episode_over or not answers(self.args.answer, o):   # nothing for us to answer
             self.pending.pop((o.sim_id, o.env_id), None)
             return
         key = (o.sim_id, o.env_id)   # a newer observation replaces a waiting one, keeping its wait time
@@ -256,6 +258,7 @@ class Server:
 
 
 def main(args: Args) -> int:
+    answers(args.answer, None)
     if args.backend == "local":
         backend = LocalBackend(args.checkpoint, args.threads, args.noise_scale)
     elif args.backend == "openpi":

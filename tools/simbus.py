@@ -20,6 +20,8 @@ from dataclasses import dataclass, field
 import lcm
 import numpy as np
 
+from cli import UserError
+
 from resteer import (action_chunk_t, event_t, image_t, instruction_t, observation_t,
                      physics_state_t, sim_command_t, sim_info_t)
 
@@ -242,6 +244,14 @@ class SimClient:
 
 
 _OBS_FP = observation_t._get_packed_fingerprint()
+
+
+def answers(mode: str, o) -> bool:
+    """Whether a responder in --answer `mode` answers observation o: all; initial = under the reset's
+    instruction (instruction_step 0); switched = after a switch. o=None only checks the mode."""
+    if mode not in ("all", "initial", "switched"):
+        raise UserError(f"--answer {mode!r}: want all, initial or switched")
+    return o is None or mode == "all" or (o.instruction_step == 0) == (mode == "initial")
 
 
 def peek_observation(data: bytes):
