@@ -37,13 +37,13 @@ from resteer import (action_chunk_t, action_sample_reply_t, action_sample_reques
 LIBERO_KEYS = {"observation/image", "observation/wrist_image", "observation/state", "prompt"}
 DROID_MAP = {
     "inputs": {
-        "observation/exterior_image_1_left": {"camera": "agentview", "size": 224},
+        "observation/exterior_image_1_left": {"camera": "exterior_1_left", "size": 224},
         "observation/wrist_image_left": {"camera": "wrist", "size": 224},
         "observation/joint_position": {"state": ["joint_position"]},
         "observation/gripper_position": {"state": ["gripper_position"]},
         "prompt": {"text": "instruction"},
     },
-    "outputs": {"action_space": "joint_velocity", "dim": 8},
+    "outputs": {"action_space": "joint_velocity", "dim": 8, "n_execute": 8},
 }
 
 
@@ -233,11 +233,12 @@ def test_droid_map_reaches_the_server_with_droid_shapes(tmp_path):
     with FakeOpenpi() as srv:
         b = ob.OpenpiBackend(SimpleNamespace(openpi_map=str(path), host="127.0.0.1", port=srv.port,
                                              openpi_timeout_s=5.0, policy_id="t"))
-        assert b.cameras == ["agentview", "wrist"] and (b.dim, b.action_space) == (8, action_chunk_t.JOINT_VELOCITY)
+        assert b.cameras == ["exterior_1_left", "wrist"] and (b.dim, b.action_space) == (8, action_chunk_t.JOINT_VELOCITY)
+        assert b.n_execute == 8 and ob.load_map("droid") == ob.load_map(str(path))   # the built-in map is the same
         o = _obs()
         with pytest.raises(ValueError, match="no camera frames"):
             b.request(o)
-        b.images.add("", _frame(o, "agentview", 96, 64, jpeg=False))    # not square: padded
+        b.images.add("", _frame(o, "exterior_1_left", 96, 64, jpeg=False))    # not square: padded
         b.images.add("", _frame(o, "wrist", 80, 80, jpeg=True))
         out = b.chunks([o], [0])
         assert out.shape == (1, 15, 8) and abs(out[0, 0, 0] - len(o.instruction) / 100) < 1e-6
@@ -265,8 +266,11 @@ def test_map_and_reply_checks():
         ob.load_map(_write({"inputs": {"s": {"state": ["elbow"]}}}))
     with pytest.raises(UserError, match="exactly one"):
         ob.load_map(_write({"inputs": {"s": {"camera": "wrist", "text": "instruction"}}}))
+    with pytest.raises(UserError, match="n_execute .* must be an int >= 1"):
+        ob.load_map(_write({"outputs": {"n_execute": 0}}))
     m = ob.load_map("")
-    assert set(m["inputs"]) == LIBERO_KEYS and m["outputs"] == {"action_space": "eef_delta", "dim": 7}
+    assert set(m["inputs"]) == LIBERO_KEYS and m["outputs"] == {"action_space": "eef_delta", "dim": 7, "n_execute": 5}
+    assert ob.load_map("libero") == m and ob.load_map("droid")["outputs"]["n_execute"] == 8
     ok = np.zeros((10, 7))
     ok[0, 0] = 1.0005
     assert ob.check_reply({"actions": ok}, 7)[0, 0] == 1.0          # within 1e-3: clipped
@@ -335,3 +339,26 @@ def test_malformed_replies_are_errors_not_crashes(url):
         for env in range(3):
             advanced(c, env, 10)
         assert len(pol.errors()) == 3 and pol.proc.poll() is None
+
+
+# ---------------------------------------------------------------------------- (b) DROID round trip
+def test_droid_round_trip_through_the_droid_kitchen_sim(url):
+    """--openpi-map droid against the droid_kitchen scene: DROID keys and shapes reach the server, its
+    15 x 8 joint-velocity replies move the arm, and the map's open-loop horizon 8 is the n_execute."""
+    with FakeOpenpi() as srv, sim_daemon(url, "--scene", "droid_kitchen", "--cameras", "exterior_1_left,wrist",
+                                         "--camera-hz", 15, "--camera-size", 64), \
+            policy(url, srv.port, "--openpi-map", "droid") as pol:
+        c = client(url)
+        got = listen(c)
+        o = c.reset(0, seed=1, instruction="close the oven")
+        advanced(c, 0, 17)
+        req = srv.requests[0]
+        assert set(req) == set(DROID_MAP["inputs"]) and req["prompt"] == "close the oven"
+        for k in ("observation/exterior_image_1_left", "observation/wrist_image_left"):
+            assert req[k].dtype == np.uint8 and req[k].shape == (224, 224, 3) and req[k].max() > 0
+        assert np.allclose(req["observation/joint_position"], o.joint_pos, atol=1e-6)
+        first = [ch for ch in got["chunks"] if ch.obs_step == 0][0]
+        assert (first.horizon, first.dim, first.n_execute) == (15, 8, 8)
+        assert first.action_space == action_chunk_t.JOINT_VELOCITY
+        assert [ch.obs_step for ch in got["chunks"]][:3] == [0, 8, 16]
+        assert not [e for e in c.events if e.type == event_t.REJECTED_INPUT] and pol.errors() == []

@@ -269,13 +269,12 @@ def test_reset_command_and_step_limit(url):
 
 
 def test_policy_process_openpi_droid_map_drives_the_bridge(url):
-    """The deploy path of docs/deploy.md: bridge (fake) + serve_policy --backend openpi with
-    docs/openpi_droid_map.json (the DROID map of docs/openpi.md) and --n-execute 8."""
+    """The deploy path of docs/deploy.md: bridge (fake) + serve_policy --backend openpi --openpi-map droid
+    (the built-in DROID map, = docs/openpi_droid_map.json): its open-loop horizon 8 is the default n_execute."""
     from test_openpi import DROID_MAP, FakeOpenpi, policy
-    path = ROOT / "docs" / "openpi_droid_map.json"
-    assert json.loads(path.read_text()) == DROID_MAP
-    with FakeOpenpi() as srv, bridge(url, "--instruction", "close the oven", "--cameras", "agentview=1,wrist=2"), \
-            policy(url, srv.port, "--openpi-map", path, "--n-execute", 8) as pol:
+    assert json.loads((ROOT / "docs" / "openpi_droid_map.json").read_text()) == DROID_MAP
+    with FakeOpenpi() as srv, bridge(url, "--instruction", "close the oven", "--cameras", "exterior_1_left=1,wrist=2"), \
+            policy(url, srv.port, "--openpi-map", "droid") as pol:
         c = SimClient(Bus(url), "droid")
         # the policy answers within milliseconds, so step 0 may be gone before this client looks:
         # wait for a step >= 8 and compare with the reset pose

@@ -1,14 +1,14 @@
 """openpi backend of tools/serve_policy.py: forwards observations to an openpi policy server.
 
     .venv/bin/python tools/serve_policy.py --backend openpi --host gpu-box --port 8000 \
-        [--openpi-map droid.json] &
+        [--openpi-map droid] &                      # built-in maps: libero (default), droid; or a JSON file
 
 The stock openpi protocol (websocket, msgpack with numpy arrays via openpi_client.msgpack_numpy):
 the server sends a metadata dict when a client connects; each request is one observation dict
 (with a "prompt"); the reply holds "actions" (horizon x dim), or a str traceback after which the
 server closes the connection. There is no batch and no noise input: N chunks = N requests.
 
-The map (JSON, --openpi-map; default LIBERO_MAP below; docs/openpi.md) says how a request dict is
+The map (--openpi-map: libero = LIBERO_MAP (default), droid = DROID_MAP below, or a JSON file; docs/openpi.md) says how a request dict is
 built from an observation_t and its camera frames, and what the reply must look like. The
 connection is lazy, reconnects after a drop and backs off while the server is unreachable; those
 problems raise Unavailable (serve_policy keeps the observation pending and reports each outage
@@ -37,8 +37,23 @@ LIBERO_MAP = {
         "observation/state": {"state": ["eef_pos", "eef_axis_angle", "gripper_qpos"], "dtype": "float32"},
         "prompt": {"text": "instruction"},
     },
-    "outputs": {"action_space": "eef_delta", "dim": 7},
+    "outputs": {"action_space": "eef_delta", "dim": 7, "n_execute": 5},   # replan_steps 5 of that example
 }
+# DROID (pi05_droid, pi0_fast_droid, ...): the keys of openpi's examples/droid/main.py; 15 x 8 chunks
+# (joint velocities + gripper position) of which the example executes 8 (open-loop horizon).
+# Cameras: the droid_kitchen sim's exterior_1_left and wrist; tools/robot_bridge.py publishes a real
+# robot's cameras under the same names (--cameras exterior_1_left=SERIAL,wrist=SERIAL).
+DROID_MAP = {
+    "inputs": {
+        "observation/exterior_image_1_left": {"camera": "exterior_1_left", "size": 224},
+        "observation/wrist_image_left": {"camera": "wrist", "size": 224},
+        "observation/joint_position": {"state": ["joint_position"]},
+        "observation/gripper_position": {"state": ["gripper_position"]},
+        "prompt": {"text": "instruction"},
+    },
+    "outputs": {"action_space": "joint_velocity", "dim": 8, "n_execute": 8},
+}
+BUILTIN_MAPS = {"libero": LIBERO_MAP, "droid": DROID_MAP}
 MAX_OPENING_M = 0.08   # the fingers' full opening (2 x 0.04 m slide range, sim/scenes/libero_goal.xml)
 
 
@@ -82,9 +97,10 @@ class BadReply(ValueError):
 
 
 def load_map(path: str) -> dict:
-    """The map in `path` ("" = LIBERO_MAP), checked; a UserError says what is wrong."""
-    m = json.loads(json.dumps(LIBERO_MAP))
-    if path:
+    """The map in `path` ("" or "libero" = LIBERO_MAP, "droid" = DROID_MAP, else a JSON file over
+    LIBERO_MAP's defaults), checked; a UserError says what is wrong."""
+    m = json.loads(json.dumps(BUILTIN_MAPS.get(path or "libero", LIBERO_MAP)))
+    if path and path not in BUILTIN_MAPS:
         try:
             with open(path) as f:
                 user = json.load(f)
@@ -116,6 +132,8 @@ def load_map(path: str) -> dict:
     out = m["outputs"]
     if out.get("action_space") not in ACTION_SPACES or not isinstance(out.get("dim"), int):
         raise UserError(f"{where}: outputs need action_space ({', '.join(ACTION_SPACES)}) and an int dim")
+    if not isinstance(out.get("n_execute"), int) or out["n_execute"] < 1:
+        raise UserError(f"{where}: outputs.n_execute (actions executed per chunk) must be an int >= 1")
     return m
 
 
@@ -283,6 +301,7 @@ class OpenpiBackend:
         self.map = load_map(getattr(args, "openpi_map", ""))
         out = self.map["outputs"]
         self.dim, self.action_space = out["dim"], ACTION_SPACES[out["action_space"]]
+        self.n_execute = out["n_execute"]     # serve_policy's default --n-execute (open-loop horizon)
         self.cameras = sorted({s["camera"] for s in self.map["inputs"].values() if "camera" in s})
         self.images = ImageCache(self.cameras)
         self.conn = Connection(getattr(args, "host", "localhost"), getattr(args, "port", 8000),

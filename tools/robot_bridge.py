@@ -2,7 +2,7 @@ r"""Robot bridge: one DROID robot on the bus in the sim daemon's place (docs/dep
 
     .venv/bin/python tools/robot_bridge.py --backend fake --instruction "close the oven" &   # dry run
     python tools/robot_bridge.py --backend droid --lcm-url 'udpm://239.255.76.67:7667?ttl=1' \
-        --cameras agentview=24259877,wrist=13062452 --instruction "close the oven"
+        --cameras exterior_1_left=24259877,wrist=13062452 --instruction "close the oven"
 
 Publishes observation_t (env 0) and JPEG image_t frames (RESTEER_IMAGE_<NAME>) like the sim, and
 executes action_chunk_t JOINT_VELOCITY chunks (8 values: 7 joint velocities in [-1, 1] x 0.2 rad per

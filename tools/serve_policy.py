@@ -22,7 +22,7 @@ from __future__ import annotations
 import sys
 import time
 import zlib
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
@@ -41,12 +41,12 @@ class Args:
     backend: str = "local"         # local | openpi
     host: str = "localhost"        # openpi policy server host
     port: int = 8000               # openpi policy server port
-    openpi_map: str = ""           # JSON file mapping openpi keys to our fields ("" = LIBERO map)
+    openpi_map: str = ""           # openpi keys <- our fields: libero ("" = default), droid, or a JSON file (docs/openpi.md)
     openpi_timeout_s: float = 30.0  # openpi: wait this long for a reply before reconnecting
     camera_timeout_s: float = 1.0  # wait this long for an observation's camera frames
     lcm_url: str = ""              # LCM provider ("" = LCM default)
     sim_id: str = ""               # serve only this sim ("" = every sim on the bus)
-    n_execute: int = 5             # actions of each chunk the sim executes before asking again
+    n_execute: int = 0             # actions of each chunk the sim executes before asking again (0 = the backend's: 5; openpi: the map's, droid 8)
     seed: int = 0                  # sampling seed
     policy_id: str = "policy"      # our id in events and sample replies
     threads: int = 1               # torch threads
@@ -266,6 +266,9 @@ def main(args: Args) -> int:
         backend = OpenpiBackend(args)
     else:
         raise UserError(f"unknown backend '{args.backend}' (local, openpi)")
+    if args.n_execute < 0:
+        raise UserError(f"--n-execute must be >= 0 (0 = the backend's), got {args.n_execute}")
+    args = replace(args, n_execute=args.n_execute or getattr(backend, "n_execute", 5))
     bus = Bus(args.lcm_url)
     srv = Server(args, bus, backend)
     bus.lc.subscribe(OBS, srv.on_obs_raw).set_queue_capacity(10000)
