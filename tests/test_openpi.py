@@ -35,16 +35,9 @@ from resteer import (action_chunk_t, action_sample_reply_t, action_sample_reques
                      observation_t)
 
 LIBERO_KEYS = {"observation/image", "observation/wrist_image", "observation/state", "prompt"}
-DROID_MAP = {
-    "inputs": {
-        "observation/exterior_image_1_left": {"camera": "exterior_1_left", "size": 224},
-        "observation/wrist_image_left": {"camera": "wrist", "size": 224},
-        "observation/joint_position": {"state": ["joint_position"]},
-        "observation/gripper_position": {"state": ["gripper_position"]},
-        "prompt": {"text": "instruction"},
-    },
-    "outputs": {"action_space": "joint_velocity", "dim": 8, "n_execute": 8},
-}
+DROID_MAP = ob.DROID_MAP
+DROID_KEYS = {"observation/exterior_image_1_left", "observation/wrist_image_left", "observation/joint_position",
+              "observation/gripper_position", "prompt"}   # openpi's examples/droid/main.py
 
 
 class FakeOpenpi:
@@ -243,7 +236,7 @@ def test_droid_map_reaches_the_server_with_droid_shapes(tmp_path):
         out = b.chunks([o], [0])
         assert out.shape == (1, 15, 8) and abs(out[0, 0, 0] - len(o.instruction) / 100) < 1e-6
         req = srv.requests[-1]
-        assert set(req) == set(DROID_MAP["inputs"]) and req["prompt"] == o.instruction
+        assert set(req) == DROID_KEYS and req["prompt"] == o.instruction
         for k in ("observation/exterior_image_1_left", "observation/wrist_image_left"):
             assert req[k].dtype == np.uint8 and req[k].shape == (224, 224, 3)
         ext = req["observation/exterior_image_1_left"]
@@ -353,7 +346,7 @@ def test_droid_round_trip_through_the_droid_kitchen_sim(url):
         o = c.reset(0, seed=1, instruction="close the oven")
         advanced(c, 0, 17)
         req = srv.requests[0]
-        assert set(req) == set(DROID_MAP["inputs"]) and req["prompt"] == "close the oven"
+        assert set(req) == DROID_KEYS and req["prompt"] == "close the oven"
         for k in ("observation/exterior_image_1_left", "observation/wrist_image_left"):
             assert req[k].dtype == np.uint8 and req[k].shape == (224, 224, 3) and req[k].max() > 0
         assert np.allclose(req["observation/joint_position"], o.joint_pos, atol=1e-6)

@@ -271,7 +271,7 @@ def test_reset_command_and_step_limit(url):
 def test_policy_process_openpi_droid_map_drives_the_bridge(url):
     """The deploy path of docs/deploy.md: bridge (fake) + serve_policy --backend openpi --openpi-map droid
     (the built-in DROID map, = docs/openpi_droid_map.json): its open-loop horizon 8 is the default n_execute."""
-    from test_openpi import DROID_MAP, FakeOpenpi, policy
+    from test_openpi import DROID_KEYS, DROID_MAP, FakeOpenpi, policy
     assert json.loads((ROOT / "docs" / "openpi_droid_map.json").read_text()) == DROID_MAP
     with FakeOpenpi() as srv, bridge(url, "--instruction", "close the oven", "--cameras", "exterior_1_left=1,wrist=2"), \
             policy(url, srv.port, "--openpi-map", "droid") as pol:
@@ -280,7 +280,7 @@ def test_policy_process_openpi_droid_map_drives_the_bridge(url):
         # wait for a step >= 8 and compare with the reset pose
         o8 = c.wait(lambda: (n := c.obs.get(0)) is not None and n.step >= 8 and n, "step 8")
         req = srv.requests[0]
-        assert set(req) == set(DROID_MAP["inputs"]) and req["prompt"] == "close the oven"
+        assert set(req) == DROID_KEYS and req["prompt"] == "close the oven"
         for k in ("observation/exterior_image_1_left", "observation/wrist_image_left"):
             assert req[k].shape == (224, 224, 3) and req[k].dtype == np.uint8
         assert np.allclose(req["observation/joint_position"], Q0, atol=1e-6)
