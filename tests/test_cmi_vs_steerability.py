@@ -44,7 +44,8 @@ def test_pearson_over_checkpoints_and_reuse(tmp_path, capsys):
     assert [r["cmi"] for r in rows] == cmis and len(set(cmis)) == 3      # different policies, different CMI
     assert res["pearson_r"] == pytest.approx(np.corrcoef(cmis, scores)[0, 1])
     states = json.loads((tmp_path / "h2" / "cmi_base" / "cmi_summary.json").read_text())["overall"]["states"]
-    assert states == 10 * 2                                              # 10 tasks x 1 episode x steps 0, 10
+    tasks = [d for d in (ROOT / "data" / "demos").iterdir() if d.is_dir() and any(d.glob("*.lcmlog.zst"))]
+    assert tasks and states == len(tasks) * 2                            # 1 episode per task x steps 0, 10
     assert (tmp_path / "h2" / "cmi_vs_steerability.png").stat().st_size > 1000
     saved = json.loads((tmp_path / "h2" / "h2.json").read_text())
     assert saved["pearson_r"] == res["pearson_r"] and saved["config"]["steps"] == "0:20:10"
