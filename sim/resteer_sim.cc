@@ -418,22 +418,20 @@ class Daemon {
     e.last_action = a;
     mjData* d = e.d;
     try {
-      if (joint_space()) {
-        jv::Goal g;
-        for (int s = 0; s < ctl_.substeps; s++) {
-          mj_step1(m_, d);
-          if (s == 0) g = jv::make_goal(d, arm_, a.data());
-          jv::apply(m_, d, arm_, g, s, ctl_.substeps, e.scratch);
-          mj_step2(m_, d);
+      // the scene's controller sets ctrl between the position/velocity stage and the rest of each substep
+      const bool jv_ctl = joint_space();
+      jv::Goal jg;
+      osc::Goal og;
+      for (int s = 0; s < ctl_.substeps; s++) {
+        mj_step1(m_, d);
+        if (jv_ctl) {
+          if (s == 0) jg = jv::make_goal(d, arm_, a.data());
+          jv::apply(m_, d, arm_, jg, s, ctl_.substeps, e.scratch);
+        } else {
+          if (s == 0) og = osc::make_goal(d, arm_, a.data());
+          osc::apply(m_, d, arm_, og, e.scratch);
         }
-      } else {
-        osc::Goal g;
-        for (int s = 0; s < ctl_.substeps; s++) {
-          mj_step1(m_, d);
-          if (s == 0) g = osc::make_goal(d, arm_, a.data());
-          osc::apply(m_, d, arm_, g, e.scratch);
-          mj_step2(m_, d);
-        }
+        mj_step2(m_, d);
       }
       // positions and contacts of the new state for the observation and the predicates (the next
       // mj_step1 recomputes everything, so no full mj_forward is needed here)

@@ -74,10 +74,12 @@ def state_log(args: Args, out: Path) -> Path:
 
 
 def pearson(x, y):
+    """Pearson r over the pairs where both are finite (None if < 3 pairs or no spread)."""
     x, y = np.asarray(x, float), np.asarray(y, float)
-    if len(x) < 3 or np.std(x) == 0 or np.std(y) == 0:
+    ok = np.isfinite(x) & np.isfinite(y)
+    if ok.sum() < 3 or np.std(x[ok]) == 0 or np.std(y[ok]) == 0:
         return None
-    return float(np.corrcoef(x, y)[0, 1])
+    return float(np.corrcoef(x[ok], y[ok])[0, 1])
 
 
 def scatter(rows: list[dict], r, path: Path) -> None:

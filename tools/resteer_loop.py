@@ -39,6 +39,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tools"))
 import cmi  # noqa: E402
+from cmi_vs_steerability import pearson  # noqa: E402
 import collect_demos  # noqa: E402
 import dataset  # noqa: E402
 import evaluate  # noqa: E402
@@ -250,14 +251,6 @@ class Loop:
             for f in sorted(task.glob("*.lcmlog.zst"))[:self.c["states_per_task"]]:
                 events += [(e.utime, e.channel, e.data) for e in lcmlog.read(str(f))]
         lcmlog.write(str(self.out / "states.lcmlog"), events)
-
-
-def pearson(x: list, y: list):
-    x, y = np.asarray(x, float), np.asarray(y, float)
-    ok = np.isfinite(x) & np.isfinite(y)
-    if ok.sum() < 3 or np.std(x[ok]) == 0 or np.std(y[ok]) == 0:
-        return None
-    return float(np.corrcoef(x[ok], y[ok])[0, 1])
 
 
 def figures(rows: list[dict], out: Path) -> None:

@@ -82,9 +82,13 @@ class LocalBackend:
         # 8 values per action: DROID joint velocities + gripper position (a droid_kitchen policy)
         self.action_space = action_chunk_t.JOINT_VELOCITY if cfg.action_dim == 8 else action_chunk_t.EEF_DELTA
 
+    def features(self, obs: list) -> np.ndarray:
+        """The model's input features of observation messages (raises ValueError)."""
+        return self.pm.features(self.pm.obs_batch(obs), joint_pos=self.model.cfg.joint_pos)
+
     def chunks(self, obs: list, seeds: list[int]) -> np.ndarray:
         """(B, horizon, dim) for observations (raises ValueError/UnknownInstruction)."""
-        feats = self.pm.features(self.pm.obs_batch(obs), joint_pos=self.model.cfg.joint_pos)
+        feats = self.features(obs)
         tokens = self.model.tokenize([o.instruction for o in obs])
         h, a = self.shape
         noise = self.torch.stack([self.torch.randn(1, h * a, generator=self.torch.Generator().manual_seed(s))
@@ -104,7 +108,7 @@ class LocalBackend:
 
     def samples(self, o, instructions: list[str], n: int, seed: int) -> np.ndarray:
         """(L, n, horizon, dim): n chunks per instruction at observation o, one batched call."""
-        feats = np.repeat(self.pm.features(self.pm.obs_batch([o]), joint_pos=self.model.cfg.joint_pos), len(instructions), axis=0)
+        feats = np.repeat(self.features([o]), len(instructions), axis=0)
         tokens = self.model.tokenize(instructions)
         return self.model.sample(feats, tokens, n=n, seed=seed)
 
