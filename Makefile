@@ -66,9 +66,9 @@ $(MJ_WHEEL_LIB): $(VENV)/.ready
 	cd $(BUILD)/mujoco-wheel && $(abspath $(PY)) -c "import zipfile,glob; zipfile.ZipFile(glob.glob('*.whl')[0]).extract('mujoco/libmujoco.so.2.2.2', '.')"
 	mv $(BUILD)/mujoco-wheel/mujoco/libmujoco.so.2.2.2 $@ && rm -rf $(BUILD)/mujoco-wheel
 
-$(SIM): sim/resteer_sim.cc $(wildcard sim/*.h) $(BUILD)/.lcmgen $(BUILD)/.apt $(MJ_DEP)
+$(SIM): $(wildcard sim/*.cc) $(wildcard sim/*.h) $(BUILD)/.lcmgen $(BUILD)/.apt $(MJ_DEP)
 	$(CXX) -std=c++17 $(CXXFLAGS) -I$(LCMGEN)/cpp -I$(LCM_PREFIX)/include -I/usr/include/eigen3 \
-	  $$(pkg-config --cflags opencv4) sim/resteer_sim.cc -o $@ \
+	  $$(pkg-config --cflags opencv4) $(wildcard sim/*.cc) -o $@ \
 	  -L$(LCM_PREFIX)/lib -Wl,-rpath,$(abspath $(LCM_PREFIX)/lib) -llcm $(MJ_LINK) \
 	  -lopencv_imgcodecs -lopencv_core -lEGL -lpthread
 

@@ -9,21 +9,28 @@ source; 10 repeats = 18,000 cross-task + 2,000 same-task rollouts) and measures,
 same run, raw mj_step on the same model with as many concurrent processes as threads.
 Ceiling wall time = physics steps the evaluation needed (warm-up + policy steps, x 25
 substeps) / raw rate; fraction of the ceiling = ceiling wall time / actual wall time.
+The raw rate is measured on a resting layout (arm still, 16 contacts); the states of real
+rollouts (grasps, pushes, drawers) cost more per mj_step, so the daemon also reports the CPU
+its physics threads spent in the substeps (mj_step1/mj_step2 + controller; its exit line):
+physics_cpu_s / threads is the wall time of this run's own physics on the cores, and
+fraction_of_own_physics = that / wall time (what the evaluator, bus and policy cost on top).
 --repeats 1 runs a tenth of the grid; the table also extrapolates to 10 repeats.
 Resumable (the evaluator resumes); the wall time counts only this run's rollouts.
 """
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tools"))
 import evaluate  # noqa: E402
+import lcmlog  # noqa: E402
 
 SUBSTEPS = 25
 
@@ -49,12 +56,14 @@ def raw_rate(procs: int, steps: int) -> float:
 
 def main(args: Args) -> dict:
     raw_before = raw_rate(args.threads, args.raw_steps)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    sim_log = open(out / "sim.log", "w")
     sim = subprocess.Popen([str(ROOT / "build" / "resteer-sim"), "--lcm-url", args.url, "--sim-id", "bench",
-                            "--envs", str(args.envs), "--threads", str(args.threads)], stderr=subprocess.DEVNULL)
+                            "--envs", str(args.envs), "--threads", str(args.threads)], stderr=sim_log)
     pol = subprocess.Popen([sys.executable, str(ROOT / "tools" / "serve_policy.py"), "--lcm-url", args.url,
                             "--checkpoint", args.checkpoint, "--threads", "1",
                             "--gather-ms", str(args.gather_ms)], stderr=subprocess.DEVNULL)
-    out = Path(args.out)
     done_before = set()
     if (out / "rollouts.jsonl").exists():
         done_before = {json.loads(x)["seed"] for x in (out / "rollouts.jsonl").read_text().splitlines() if x}
@@ -64,8 +73,11 @@ def main(args: Args) -> dict:
         evaluate.main(evaluate.Args(out=args.out, lcm_url=args.url, repeats=args.repeats, discover_s=1.5))
         wall = time.time() - t0
     finally:
-        sim.kill()
         pol.kill()
+        sim.terminate()   # its exit line carries the physics CPU
+        sim.wait(timeout=30)
+        sim_log.close()
+    sim_err = (out / "sim.log").read_text()
     raw_after = raw_rate(args.threads, args.raw_steps)
     raw = (raw_before + raw_after) / 2
     recs = [json.loads(x) for x in (out / "rollouts.jsonl").read_text().splitlines() if x]
@@ -78,10 +90,19 @@ def main(args: Args) -> dict:
            "mj_steps": steps * SUBSTEPS, "raw_mj_step_per_s": raw, "ceiling_wall_s": ceiling_wall,
            "fraction_of_ceiling": ceiling_wall / wall, "projected_full_wall_s": wall * scale,
            "projected_full_ceiling_s": ceiling_wall * scale, "envs": args.envs, "threads": args.threads}
+    m = re.search(r"control_steps (\d+) physics_cpu_s ([\d.]+)", sim_err)
+    if m:   # every control step of the daemon (this run's rollouts and their warm-ups)
+        phys = float(m.group(2))
+        res.update({"sim_control_steps": int(m.group(1)), "physics_cpu_s": phys,
+                    "physics_us_per_control_step": phys * 1e6 / max(int(m.group(1)), 1),
+                    "raw_us_per_control_step": SUBSTEPS * 1e6 / (raw / args.threads),
+                    "own_physics_wall_s": phys / args.threads,
+                    "fraction_of_own_physics": phys / args.threads / wall})
     print("| measure | value |\n|---|---|")
     for k, v in res.items():
         print(f"| {k} | {v:.3f} |" if isinstance(v, float) else f"| {k} | {v} |")
-    (out / "bench_eval_full.json").write_text(json.dumps(res, indent=1))
+    rec = {"format": "resteer-bench-eval-full", "format_version": 1, "config": asdict(args), **res}
+    lcmlog.write_atomic(str(out / "bench_eval_full.json"), json.dumps(rec, indent=1).encode())
     return res
 
 

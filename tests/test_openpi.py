@@ -118,6 +118,7 @@ def policy(url, port, *extra):
     err = tempfile.NamedTemporaryFile("w", suffix=".stderr", delete=False)
     proc = subprocess.Popen([sys.executable, str(ROOT / "tools" / "serve_policy.py"), "--backend", "openpi",
                              "--host", "127.0.0.1", "--port", str(port), "--lcm-url", url, "--run-s", "60",
+                             "--camera-timeout-s", "10",   # frames come within ms; a loaded CI must not miss one
                              *map(str, extra)], env=env, stderr=err, stdout=subprocess.DEVNULL)
     p = Policy(proc, err.name)
     try:

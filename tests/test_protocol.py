@@ -131,3 +131,19 @@ def test_realtime_late_chunk_runs_from_the_current_step(url):
         time.sleep(0.5)
         sim.bus.handle(0.1)
         assert sim.obs[0].last_action[0] == 0
+
+
+def test_sigterm_exits_cleanly_with_the_physics_cpu_line(url):
+    import re
+    import signal
+    with sim_daemon(url, "--threads", "2") as d:
+        sim = client(url)
+        o = sim.reset(0, seed=4, instruction=TASKS[3], step_limit=100)   # + 10 warm-up steps
+        o = sim.act(o, ZERO10, 10)
+        assert o.step == 10
+        d.proc.send_signal(signal.SIGTERM)
+        assert d.proc.wait(timeout=5) == 0
+        last = d.stderr_lines()[-1]
+        m = re.search(r"exit: control_steps (\d+) physics_cpu_s ([\d.]+)", last)
+        assert m, last
+        assert int(m.group(1)) == 20 and float(m.group(2)) > 0

@@ -10,6 +10,7 @@ from conftest import bus_url, sim_daemon
 import collect_demos
 import dataset
 import log_to_dataset
+import bridge_plan
 import steergen
 
 Q0 = np.array([0.0, 1.0, 0.0, 0.0])           # gripper pointing down (wxyz)
@@ -25,19 +26,19 @@ def rot_z(q, ang):
 
 def test_waypoint_counts_and_spacing():
     p0 = np.array([0.1, 0.0, 1.0])
-    assert steergen.n_waypoints(p0, Q0, p0 + [0.1, 0, 0], Q0) == 21             # 20 x 5 mm, both ends
+    assert bridge_plan.n_waypoints(p0, Q0, p0 + [0.1, 0, 0], Q0) == 21             # 20 x 5 mm, both ends
     q1 = rot_z(Q0, 0.5)
     # quaternion distance |q1 - q2| = 2 sin(angle / 4): 0.5 rad -> 0.2494 -> 5 segments of 0.1 rad
-    assert abs(steergen.quat_dist(Q0, q1) - 2 * math.sin(0.125)) < 1e-12
-    assert steergen.n_waypoints(p0, Q0, p0, q1) == 6
-    assert steergen.n_waypoints(p0, Q0, p0 + [0.1, 0, 0], q1) == 21             # combined: the max
-    assert steergen.n_waypoints(p0, Q0, p0 + [0.01, 0, 0], q1) == 6
-    assert steergen.n_waypoints(p0, Q0, p0, Q0) == 2                            # no motion: both ends
-    assert steergen.n_waypoints(p0, Q0, p0, -Q0) == 2                           # q and -q: same rotation
-    W = steergen.waypoints(p0, Q0, p0 + [0.03, -0.04, 0.02], rot_z(Q0, 1.3))
+    assert abs(bridge_plan.quat_dist(Q0, q1) - 2 * math.sin(0.125)) < 1e-12
+    assert bridge_plan.n_waypoints(p0, Q0, p0, q1) == 6
+    assert bridge_plan.n_waypoints(p0, Q0, p0 + [0.1, 0, 0], q1) == 21             # combined: the max
+    assert bridge_plan.n_waypoints(p0, Q0, p0 + [0.01, 0, 0], q1) == 6
+    assert bridge_plan.n_waypoints(p0, Q0, p0, Q0) == 2                            # no motion: both ends
+    assert bridge_plan.n_waypoints(p0, Q0, p0, -Q0) == 2                           # q and -q: same rotation
+    W = bridge_plan.waypoints(p0, Q0, p0 + [0.03, -0.04, 0.02], rot_z(Q0, 1.3))
     assert np.allclose(W[0], np.r_[p0, Q0]) and np.allclose(W[-1, :3], p0 + [0.03, -0.04, 0.02])
     assert np.all(np.linalg.norm(np.diff(W[:, :3], axis=0), axis=1) <= 0.005 + 1e-12)
-    assert all(steergen.quat_dist(W[i, 3:], W[i + 1, 3:]) <= 0.05 + 1e-12 for i in range(len(W) - 1))
+    assert all(bridge_plan.quat_dist(W[i, 3:], W[i + 1, 3:]) <= 0.05 + 1e-12 for i in range(len(W) - 1))
 
 
 def hand_made(n_tasks=10):
@@ -69,7 +70,7 @@ def hand_made(n_tasks=10):
 def test_stage_matching_picks_the_documented_argmin():
     a, eps = hand_made()
     args = steergen.Args(mode="stage_matched", pairs="all", max_candidates=50)
-    bridges = steergen.plan(a, 10, args)
+    bridges = bridge_plan.plan(a, 10, args)
     assert sorted({tuple(b["pair"]) for b in bridges}) == [(3, 4), (4, 3)]        # bowl tasks only; 9 carries none
     b = next(b for b in bridges if b["pair"] == [3, 4])
     src = a["episode_frame_start"][0] + 5                                         # A's first closed (grasp) frame
@@ -79,12 +80,12 @@ def test_stage_matching_picks_the_documented_argmin():
     assert b["target"]["frame"] == cand[int(np.argmin(cost))]
     assert abs(b["cost"] - cost.min()) < 1e-6 and b["gripper"] == 1.0
     # at most max_candidates, evenly spread over the candidates
-    few = steergen.plan(a, 10, steergen.Args(mode="stage_matched", pairs="3-4", max_candidates=3))[0]
+    few = bridge_plan.plan(a, 10, steergen.Args(mode="stage_matched", pairs="3-4", max_candidates=3))[0]
     sub = [cand[i] for i in (0, 12, 23)]
     c3 = a["dist_to_go_m"][sub] + np.linalg.norm(a["eef_pos"][sub] - a["eef_pos"][src], axis=1)
     assert few["target"]["frame"] == sub[int(np.argmin(c3))]
     # step-matched: same step in demo j of A and B, gripper open
-    sm = steergen.plan(a, 10, steergen.Args(mode="step_matched", pairs="3-4,9-3", steps="0:12:4"))
+    sm = bridge_plan.plan(a, 10, steergen.Args(mode="step_matched", pairs="3-4,9-3", steps="0:12:4"))
     assert [(b["pair"], b["source"]["step"], b["target"]["step"]) for b in sm] == \
         [([3, 4], k, k) for k in (0, 4, 8)] + [([9, 3], k, k) for k in (0, 4, 8)]
     assert all(b["gripper"] == -1.0 and b["target"]["episode_id"] in (4000, 3000) for b in sm)
@@ -98,17 +99,17 @@ def test_cmi_and_random_selection_have_equal_size(tmp_path):
               {"source": 2, "target": 0, "step": 95, "cmi": 0.0}, {"source": 0, "target": 2, "step": 0, "cmi": 0.9}]
     (tmp_path / "low_cmi.json").write_text(json.dumps({"format": "resteer-low-cmi", "tuples": tuples}))
     kw = dict(tuples=str(tmp_path / "low_cmi.json"))
-    cmi, info = steergen.select(bridges, results, steergen.Args(select="cmi", **kw))
+    cmi, info = bridge_plan.select(bridges, results, steergen.Args(select="cmi", **kw))
     # steps 8..12 of 0->1 kept: 8, 10, 11; 43..47 of 1->2: 43, 44, 46, 47; 95 of 2->0 is outside the plan
     assert info["cmi_matches"] == len(cmi) == 3 + 4 + 0 + 2          # 0->2 at 0..2: 1, 2
     assert all(results[i]["kept"] for i in cmi)
-    few, _ = steergen.select(bridges, results, steergen.Args(select="cmi", max_tuples=2, **kw))
+    few, _ = bridge_plan.select(bridges, results, steergen.Args(select="cmi", max_tuples=2, **kw))
     assert len(few) == 3                                              # the 2 lowest CMI: 2->0 (none) and 0->1
-    rnd, _ = steergen.select(bridges, results, steergen.Args(select="random", seed=1, **kw))
+    rnd, _ = bridge_plan.select(bridges, results, steergen.Args(select="random", seed=1, **kw))
     assert len(rnd) == len(cmi) and rnd != cmi and all(results[i]["kept"] for i in rnd)
-    assert steergen.select(bridges, results, steergen.Args(select="random", seed=1, **kw))[0] == rnd
-    assert len(steergen.select(bridges, results, steergen.Args(select="random", random_keep=20))[0]) == 20
-    assert len(steergen.select(bridges, results, steergen.Args(select="all"))[0]) == sum(
+    assert bridge_plan.select(bridges, results, steergen.Args(select="random", seed=1, **kw))[0] == rnd
+    assert len(bridge_plan.select(bridges, results, steergen.Args(select="random", random_keep=20))[0]) == 20
+    assert len(bridge_plan.select(bridges, results, steergen.Args(select="all"))[0]) == sum(
         r["kept"] for r in results.values())
 
 
