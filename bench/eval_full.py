@@ -75,7 +75,11 @@ def main(args: Args) -> dict:
     finally:
         pol.kill()
         sim.terminate()   # its exit line carries the physics CPU
-        sim.wait(timeout=30)
+        try:
+            sim.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            sim.kill()
+            sim.wait()
         sim_log.close()
     sim_err = (out / "sim.log").read_text()
     raw_after = raw_rate(args.threads, args.raw_steps)

@@ -1,7 +1,6 @@
 // The simulation daemon's state: scene control conventions, options, environments and the
 // Daemon class. Scheduling and physics are in resteer_sim.cc, the LCM protocol in protocol.cc.
 #pragma once
-#include <getopt.h>
 #include <csignal>
 #include <ctime>
 #include <fcntl.h>

@@ -1,4 +1,6 @@
 """The switch protocol, real-time mode, cameras and several sims on one bus."""
+import re
+import signal
 import time
 import xml.etree.ElementTree as ET
 
@@ -134,8 +136,6 @@ def test_realtime_late_chunk_runs_from_the_current_step(url):
 
 
 def test_sigterm_exits_cleanly_with_the_physics_cpu_line(url):
-    import re
-    import signal
     with sim_daemon(url, "--threads", "2") as d:
         sim = client(url)
         o = sim.reset(0, seed=4, instruction=TASKS[3], step_limit=100)   # + 10 warm-up steps
