@@ -59,12 +59,21 @@ struct Options {
   double realtime_hz = 0, camera_hz = 0, info_hz = 1, republish_s = 1.0;
   bool verbose = false;
   long bench_raw_steps = 0;
+  std::string bench_replay;  // LCM log of observations (with physics states) to replay
+  int bench_repeats = 5;
 };
 
 inline int64_t now_us() {
   return std::chrono::duration_cast<std::chrono::microseconds>(
              std::chrono::system_clock::now().time_since_epoch())
       .count();
+}
+
+// CPU time of the calling thread (the physics cost of a step, whatever else shares the cores)
+inline int64_t thread_cpu_ns() {
+  timespec ts;
+  clock_gettime(CLOCK_THREAD_CPUTIME_ID, &ts);
+  return int64_t(ts.tv_sec) * 1000000000 + ts.tv_nsec;
 }
 
 using Action = std::array<double, 8>;  // EEF_DELTA uses the first 7 values
@@ -141,6 +150,9 @@ class Daemon {
   // (a few flops; no operational-space controller, no LCM, no observations).
   int bench_raw(long steps);
 
+  // bench/physics_replay: the physics of logged rollouts on their own states (sim/bench_replay.cc)
+  int bench_replay(const std::string& log_path, int repeats);
+
   ~Daemon() {
     for (auto& e : envs_)
       if (e.d) mj_deleteData(e.d);
@@ -169,6 +181,11 @@ class Daemon {
 
   // ---------------------------------------------------------------- physics (worker threads)
   void step_env(Env& e);
+  // The physics of one control step: the scene's controller sets ctrl between the position/velocity
+  // stage and the rest of each substep; ctrl_out (substeps x nu), when given, records those controls.
+  void control_step(Env& e, const Action& a, double* ctrl_out = nullptr);
+  // Restores a full physics state exactly (set-state, replay): MuJoCo 2.2 has no mj_setState
+  void restore(mjData* d, const resteer::physics_state_t& s);
 
   // ---------------------------------------------------------------- protocol (main thread)
   void after_step(Env& e);

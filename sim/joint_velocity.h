@@ -43,15 +43,12 @@ inline Goal make_goal(const mjData* d, const osc::Arm& arm, const double* a) {
 // Requires mj_step1 (or mj_forward) state.
 inline void apply(const mjModel* m, mjData* d, const osc::Arm& arm, const Goal& g, int s, int n,
                   osc::Scratch& sc) {
-  const int nv = m->nv;
   const double period_s = n * m->opt.timestep, frac = double(s + 1) / n;
-  mj_fullM(m, sc.fullM.data(), d->qM);
-  Eigen::Matrix<double, 7, 7> M;
+  const Eigen::Matrix<double, 7, 7> M = osc::arm_mass(m, d, arm);
   Eigen::Matrix<double, 7, 1> acc;
   const double kp = kOmegaRadS * kOmegaRadS, kd = 2.0 * kOmegaRadS;
   for (int i = 0; i < 7; i++) {
     int di = arm.dof[i];
-    for (int k = 0; k < 7; k++) M(i, k) = sc.fullM[di * nv + arm.dof[k]];
     double q_des = g.q0[i] + g.dq[i] * frac, qd_des = g.dq[i] / period_s;
     acc(i) = kp * (q_des - d->qpos[arm.qadr[i]]) + kd * (qd_des - d->qvel[di]);
   }

@@ -101,21 +101,36 @@ inline Vec3 orientation_error(const Mat3& desired, const Mat3& current) {
 
 // Scratch buffers per environment (no allocation in the loop).
 struct Scratch {
-  std::vector<mjtNum> jacp, jacr, fullM;
+  std::vector<mjtNum> jacp, jacr;
   void init(const mjModel* m) {
     jacp.assign(3 * m->nv, 0);
     jacr.assign(3 * m->nv, 0);
-    fullM.assign(m->nv * m->nv, 0);
   }
 };
+
+// The arm's 7 x 7 block of the joint-space inertia, read straight from MuJoCo's sparse qM (row i
+// holds dof i and then its ancestors, dof_Madr / dof_parentid): the same numbers mj_fullM would
+// give, without filling the whole nv x nv matrix every substep.
+inline Eigen::Matrix<double, 7, 7> arm_mass(const mjModel* m, const mjData* d, const Arm& arm) {
+  Eigen::Matrix<double, 7, 7> M = Eigen::Matrix<double, 7, 7>::Zero();
+  for (int i = 0; i < 7; i++) {
+    int adr = m->dof_Madr[arm.dof[i]];
+    M(i, i) = d->qM[adr];
+    for (int j = m->dof_parentid[arm.dof[i]]; j >= 0; j = m->dof_parentid[j]) {
+      adr++;
+      for (int k = 0; k < 7; k++)
+        if (arm.dof[k] == j) M(i, k) = M(k, i) = d->qM[adr];
+    }
+  }
+  return M;
+}
 
 // Writes arm torques and finger forces into d->ctrl. Requires mj_step1 (or mj_forward) state.
 inline void apply(const mjModel* m, mjData* d, const Arm& arm, const Goal& g, Scratch& s) {
   const int nv = m->nv;
   mj_jacSite(m, d, s.jacp.data(), s.jacr.data(), arm.site);
-  mj_fullM(m, s.fullM.data(), d->qM);
   Eigen::Matrix<double, 6, 7> J;
-  Eigen::Matrix<double, 7, 7> M;
+  const Eigen::Matrix<double, 7, 7> M = arm_mass(m, d, arm);
   Eigen::Matrix<double, 7, 1> q, qd, bias;
   for (int i = 0; i < 7; i++) {
     int di = arm.dof[i];
@@ -123,7 +138,6 @@ inline void apply(const mjModel* m, mjData* d, const Arm& arm, const Goal& g, Sc
       J(r, i) = s.jacp[r * nv + di];
       J(r + 3, i) = s.jacr[r * nv + di];
     }
-    for (int k = 0; k < 7; k++) M(i, k) = s.fullM[di * nv + arm.dof[k]];
     q(i) = d->qpos[arm.qadr[i]];
     qd(i) = d->qvel[di];
     bias(i) = d->qfrc_bias[di];

@@ -353,6 +353,17 @@ void Daemon::on_command(const lcm::ReceiveBuffer* rb, const std::string& ch) {
   }
   end_episode(e, event_t::END_CLOSED);
   mjData* d = e.d;
+  restore(d, s);
+  e.bad_qacc = d->warning[mjWARN_BADQACC].number;
+  for (size_t t = 0; t < scene_.tasks.size(); t++) e.success_now[t] = scene_.tasks[t].done(m_, d);
+  e.seed = -1;
+  e.step = c.step;
+  begin(e, c, task, stop);
+  e.gripper_cmd = d->ctrl[arm_.finger_act[0]] > 0 ? 1.0 : -1.0;
+  start_running(e, event_t::STATE_SET, "state set at step " + std::to_string(c.step));
+}
+
+void Daemon::restore(mjData* d, const resteer::physics_state_t& s) {
   mj_resetData(m_, d);
   d->time = s.time_s;
   std::copy(s.qpos.begin(), s.qpos.end(), d->qpos);
@@ -365,15 +376,10 @@ void Daemon::on_command(const lcm::ReceiveBuffer* rb, const std::string& ch) {
     std::copy(s.mocap_quat[i].begin(), s.mocap_quat[i].end(), d->mocap_quat + 4 * i);
   }
   mj_forward(m_, d);
-  // mj_forward refines qacc_warmstart; the saved value is the one the next step must see
+  // mj_forward refines qacc_warmstart, and MuJoCo 2.2's kinematics re-normalizes the quaternions in
+  // qpos in place (a last-bit change): the saved values are the ones the next step must see
   std::copy(s.qacc_warmstart.begin(), s.qacc_warmstart.end(), d->qacc_warmstart);
-  e.bad_qacc = d->warning[mjWARN_BADQACC].number;
-  for (size_t t = 0; t < scene_.tasks.size(); t++) e.success_now[t] = scene_.tasks[t].done(m_, d);
-  e.seed = -1;
-  e.step = c.step;
-  begin(e, c, task, stop);
-  e.gripper_cmd = d->ctrl[arm_.finger_act[0]] > 0 ? 1.0 : -1.0;
-  start_running(e, event_t::STATE_SET, "state set at step " + std::to_string(c.step));
+  std::copy(s.qpos.begin(), s.qpos.end(), d->qpos);
 }
 
 void Daemon::begin(Env& e, const sim_command_t& c, int task, int stop) {

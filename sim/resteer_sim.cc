@@ -36,17 +36,14 @@ static void usage(const char* prog) {
                "  --jpeg-quality Q    90                 JPEG quality; 0 publishes raw RGB\n"
                "  --info-hz HZ        1                  heartbeat rate (wall clock)\n"
                "  --republish-s S     1                  lock-step: re-publish the observation of an env waiting this long\n"
-               "  --verbose                              also report stale (late) chunks on stderr\n"
-               "  --bench-raw-steps N 0                  print the raw mj_step rate of the scene and exit\n",
+               "  --verbose                              also report stale (late) chunks on stderr (--bench-replay:\n"
+               "                                         every step that differs from the log)\n"
+               "  --bench-raw-steps N 0                  print the raw mj_step rate of the scene and exit\n"
+               "  --bench-replay LOG                     replay the physics of a log's observation pairs, print costs, exit\n"
+               "  --bench-repeats N   5                  timed passes over the pairs (--bench-replay)\n",
                prog);
 }
 
-// CPU time of the calling thread (the physics cost of a step, whatever else shares the cores)
-static int64_t thread_cpu_ns() {
-  timespec ts;
-  clock_gettime(CLOCK_THREAD_CPUTIME_ID, &ts);
-  return int64_t(ts.tv_sec) * 1000000000 + ts.tv_nsec;
-}
 
 // SIGTERM / SIGINT: leave the loop, print the stats line, exit 0
 static volatile std::sig_atomic_t g_signal = 0;
@@ -292,6 +289,25 @@ void Daemon::wait_bus(int64_t timeout_us) {
   if (FD_ISSET(fd, &fds)) lcm_.handle();
 }
 
+void Daemon::control_step(Env& e, const Action& a, double* ctrl_out) {
+  mjData* d = e.d;
+  const bool jv_ctl = joint_space();
+  jv::Goal jg;
+  osc::Goal og;
+  for (int s = 0; s < ctl_.substeps; s++) {
+    mj_step1(m_, d);
+    if (jv_ctl) {
+      if (s == 0) jg = jv::make_goal(d, arm_, a.data());
+      jv::apply(m_, d, arm_, jg, s, ctl_.substeps, e.scratch);
+    } else {
+      if (s == 0) og = osc::make_goal(d, arm_, a.data());
+      osc::apply(m_, d, arm_, og, e.scratch);
+    }
+    if (ctrl_out) std::copy(d->ctrl, d->ctrl + m_->nu, ctrl_out + s * m_->nu);
+    mj_step2(m_, d);
+  }
+}
+
 void Daemon::step_env(Env& e) {
   Action a{};
   if (e.status == sim_info_t::ENV_RUNNING) {
@@ -314,22 +330,8 @@ void Daemon::step_env(Env& e) {
   e.last_action = a;
   mjData* d = e.d;
   try {
-    // the scene's controller sets ctrl between the position/velocity stage and the rest of each substep
-    const bool jv_ctl = joint_space();
-    jv::Goal jg;
-    osc::Goal og;
     const int64_t cpu0 = thread_cpu_ns();
-    for (int s = 0; s < ctl_.substeps; s++) {
-      mj_step1(m_, d);
-      if (jv_ctl) {
-        if (s == 0) jg = jv::make_goal(d, arm_, a.data());
-        jv::apply(m_, d, arm_, jg, s, ctl_.substeps, e.scratch);
-      } else {
-        if (s == 0) og = osc::make_goal(d, arm_, a.data());
-        osc::apply(m_, d, arm_, og, e.scratch);
-      }
-      mj_step2(m_, d);
-    }
+    control_step(e, a);
     e.physics_cpu_ns += thread_cpu_ns() - cpu0;
     e.control_steps++;
     // positions and contacts of the new state for the observation and the predicates (the next
@@ -360,6 +362,8 @@ int main(int argc, char** argv) {
                               {"jpeg-quality", required_argument, 0, 'q'}, {"info-hz", required_argument, 0, 'I'},
                               {"verbose", no_argument, 0, 'v'},         {"help", no_argument, 0, 'h'},
                               {"bench-raw-steps", required_argument, 0, 'B'},
+                              {"bench-replay", required_argument, 0, 'P'},
+                              {"bench-repeats", required_argument, 0, 'N'},
                               {"republish-s", required_argument, 0, 'R'},
                               {0, 0, 0, 0}};
   auto num = [&](const char* name, const char* s, double lo, double hi) {
@@ -388,6 +392,8 @@ int main(int argc, char** argv) {
       case 'v': o.verbose = true; break;
       case 'R': o.republish_s = num("republish-s", optarg, 0.05, 3600); break;
       case 'B': o.bench_raw_steps = long(num("bench-raw-steps", optarg, 1, 1e9)); break;
+      case 'P': o.bench_replay = optarg; break;
+      case 'N': o.bench_repeats = int(num("bench-repeats", optarg, 1, 1000)); break;
       case 'h': usage(argv[0]); return 0;
       default: usage(argv[0]); return 2;
     }
@@ -421,5 +427,6 @@ int main(int argc, char** argv) {
   Daemon daemon(o, lcm);
   if (!daemon.init()) return 1;
   if (o.bench_raw_steps > 0) return daemon.bench_raw(o.bench_raw_steps);
+  if (!o.bench_replay.empty()) return daemon.bench_replay(o.bench_replay, o.bench_repeats);
   return daemon.run();
 }

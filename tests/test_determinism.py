@@ -69,3 +69,21 @@ def test_set_state_continues_identically(url):
         assert fingerprint(restored) == fingerprint(o20) == trace[4]
         trace2, _ = rollout(sim, 1, seed=None, steps=60, first=restored)
     assert trace2 == trace[4:]
+
+
+def test_set_state_keeps_every_bit_of_the_state(url):
+    """Restoring must not touch the state it restores: MuJoCo 2.2's kinematics re-normalizes the
+    free-joint quaternions in qpos in place, which changed their last bits (and then the rollout)."""
+    with sim_daemon(url):
+        sim = client(url)
+        o = sim.reset(0, seed=5, instruction=TASKS[3], step_limit=200)
+        s = o.state
+        qpos = list(s.qpos)
+        # nudge the 4 objects' free-joint quaternions off unit length by an ulp (the last 4 x 7 qpos)
+        for adr in range(len(qpos) - 28 + 3, len(qpos), 7):
+            for k in range(4):
+                qpos[adr + k] *= 1 + 3e-16
+        s.qpos = qpos
+        restored = sim.set_state(0, s, step=0, instruction=TASKS[3], step_limit=200, episode_id=77)
+    assert list(restored.state.qpos) == qpos
+    assert list(restored.state.qacc_warmstart) == list(s.qacc_warmstart)
