@@ -10,7 +10,8 @@
 //   raw:  bare mj_step with the controls the full pass produced, substep by substep (the same
 //         trajectory without the controller: the physics ceiling on these states).
 // CPU time of this thread, full and raw alternating pair by pair (this VM drifts), median over
-// --bench-repeats passes over all pairs; then one pass with MuJoCo's stage timers. Scene variants (solver, contacts) load with --scene-dir, on the same log.
+// --bench-repeats passes over all pairs; then one pass with MuJoCo's stage timers. Scene variants
+// (solver, contacts) load with --scene-dir, on the same log.
 #include <algorithm>
 #include <map>
 #include <tuple>

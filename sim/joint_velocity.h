@@ -12,7 +12,7 @@
 #include <Eigen/Dense>
 #include <array>
 
-#include "osc.h"  // Arm (indices), Scratch (buffers), kFingerForceN
+#include "osc.h"  // Arm (indices), arm_mass, kFingerForceN
 
 namespace jv {
 
@@ -41,8 +41,7 @@ inline Goal make_goal(const mjData* d, const osc::Arm& arm, const double* a) {
 
 // Writes arm torques and finger forces into d->ctrl for substep `s` (0-based) of `n`, period T = n dt.
 // Requires mj_step1 (or mj_forward) state.
-inline void apply(const mjModel* m, mjData* d, const osc::Arm& arm, const Goal& g, int s, int n,
-                  osc::Scratch& sc) {
+inline void apply(const mjModel* m, mjData* d, const osc::Arm& arm, const Goal& g, int s, int n) {
   const double period_s = n * m->opt.timestep, frac = double(s + 1) / n;
   const Eigen::Matrix<double, 7, 7> M = osc::arm_mass(m, d, arm);
   Eigen::Matrix<double, 7, 1> acc;

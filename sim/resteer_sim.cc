@@ -44,7 +44,6 @@ static void usage(const char* prog) {
                prog);
 }
 
-
 // SIGTERM / SIGINT: leave the loop, print the stats line, exit 0
 static volatile std::sig_atomic_t g_signal = 0;
 static void on_signal(int sig) { g_signal = sig; }
@@ -298,7 +297,7 @@ void Daemon::control_step(Env& e, const Action& a, double* ctrl_out) {
     mj_step1(m_, d);
     if (jv_ctl) {
       if (s == 0) jg = jv::make_goal(d, arm_, a.data());
-      jv::apply(m_, d, arm_, jg, s, ctl_.substeps, e.scratch);
+      jv::apply(m_, d, arm_, jg, s, ctl_.substeps);
     } else {
       if (s == 0) og = osc::make_goal(d, arm_, a.data());
       osc::apply(m_, d, arm_, og, e.scratch);

@@ -5,7 +5,7 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import ROOT, SIM, TASKS, client, sim_daemon
+from conftest import ROOT, SIM, TASKS, bus_url, client, sim_daemon
 from test_determinism import actions_for
 
 import lcmlog
@@ -25,7 +25,6 @@ def replay(log, *extra):
 @pytest.fixture(scope="module")
 def episode_log(tmp_path_factory):
     """A logged episode: reset, STEPS steps of varied actions with grip changes, every observation."""
-    from conftest import bus_url
     url = bus_url()
     raw = []
     with sim_daemon(url):
