@@ -239,3 +239,43 @@ def test_real_episode_from_the_sim(tmp_path, url):
     assert list(arr["stage"]) == [0] * 6 + [1] * 6 and np.all(arr["action"][6:, 6] == 1)
     assert meta["task_instructions"] == TASKS and meta["task_names"][3]
     assert arr["episode_layout_seed"][0] == 5 and not arr["episode_success"][0]
+
+
+def switch_dataset():
+    """Two episodes by hand: ep 0 switches from task 0 to task 2 at step 4 (of 6), ep 1 never switches."""
+    task = np.array([0, 0, 0, 0, 2, 2, 1, 1, 1], np.int16)
+    step = np.array([0, 1, 2, 3, 4, 5, 0, 1, 2], np.int32)
+    arrays = {"task_id": task, "step": step, "episode": np.array([0] * 6 + [1] * 3, np.int32),
+              "action": np.arange(9 * 7, dtype=np.float32).reshape(9, 7),
+              "episode_frame_start": np.array([0, 6], np.int64), "episode_frame_count": np.array([6, 3], np.int32),
+              "episode_step_start": np.array([0, 0], np.int32), "episode_id": np.array([7, 8], np.int64),
+              "final_state_qpos": np.ones((2, 3))}
+    return arrays, {"task_instructions": ["a", "b", "c"]}
+
+
+def test_from_switch_keeps_each_episodes_frames_from_its_instruction_change(tmp_path):
+    import train_bc
+    arrays, meta = switch_dataset()
+    out, m = dataset.from_switch(arrays, meta)
+    assert out["task_id"].tolist() == [2, 2, 1, 1, 1] and out["step"].tolist() == [4, 5, 0, 1, 2]
+    assert out["action"].tolist() == arrays["action"][[4, 5, 6, 7, 8]].tolist()
+    assert out["episode_frame_start"].tolist() == [0, 2] and out["episode_frame_count"].tolist() == [2, 3]
+    assert out["episode_step_start"].tolist() == [4, 0] and out["episode_id"].tolist() == [7, 8]
+    assert m["filters"] == [{"from_switch": True, "frames_in": 9, "frames_out": 5}] and "filters" not in meta
+    ci, pad = train_bc.chunk_index(out["episode"], 3)          # still one contiguous block per episode
+    assert ci[1].tolist() == [1, 1, 1] and pad[1].tolist() == [False, True, True]
+    # the CLI writes the copy (input hash recorded); a file that is not a dataset: one error line
+    src = tmp_path / "in.rsd.zst"
+    dataset.save(str(src), arrays, meta)
+    res = subprocess.run([sys.executable, str(ROOT / "tools" / "dataset.py"), str(src), "--from-switch",
+                          str(tmp_path / "after.rsd.zst")], capture_output=True, text=True)
+    assert res.returncode == 0 and "frames\t5" in res.stdout
+    back, bm = dataset.load(str(tmp_path / "after.rsd.zst"))
+    assert back["step"].tolist() == [4, 5, 0, 1, 2] and len(bm["filters"][0]["input_sha256"]) == 64
+    bad = dict(arrays, action=arrays["action"][:5])
+    with pytest.raises(ValueError, match="not one per frame"):
+        dataset.from_switch(bad, meta)
+    (tmp_path / "junk.rsd.zst").write_bytes(b"junk")
+    res = subprocess.run([sys.executable, str(ROOT / "tools" / "dataset.py"), str(tmp_path / "junk.rsd.zst"),
+                          "--from-switch", str(tmp_path / "x.rsd.zst")], capture_output=True, text=True)
+    assert res.returncode != 0 and res.stderr.strip().startswith("error:") and len(res.stderr.strip().splitlines()) == 1

@@ -37,6 +37,18 @@ def test_score_arithmetic_on_hand_made_records():
     assert math.isnan(steer_scores.summarize([], NAMES, [0], {})["steerability_score"])
 
 
+def test_compare_labels_columns_and_prints_differences(tmp_path, capsys):
+    one = [dict(source=0, target=1, k=0, success=True), dict(source=0, target=2, k=0, success=False)]
+    two = [dict(source=0, target=1, k=0, success=True), dict(source=0, target=2, k=0, success=True)]
+    for name, recs in (("x", one), ("y", two)):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "summary.json").write_text(json.dumps(steer_scores.summarize(recs, NAMES, [0], {})))
+    assert steer_scores.main(steer_scores.Args([f"base={tmp_path}/x/summary.json", f"{tmp_path}/y/summary.json"])) == 0
+    head, _, row = capsys.readouterr().out.splitlines()[:3]
+    assert head == "| metric | base | y | Δ y |"                      # a label, else the directory name
+    assert row.startswith("| steerability (j != i) | 0.500") and row.endswith("| +0.500 |")
+
+
 GRID = dict(sources="3,9", targets="3,9", steps="0:30:10", repeats=1, discover_s=1.5, sim_timeout_s=2.0,
             stall_timeout_s=20.0)
 

@@ -233,6 +233,10 @@ def test_recorded_switch_is_labelled_source_then_target(tmp_path):
     assert (a["source"] == log_to_dataset.SOURCES.index("srbc")).all() and a["episode_success"].all()
     with pytest.raises(UserError, match="do not switch"):   # the check fails for a wrong k
         srbc.build_dataset([dict(ep, k=7)], tmp_path / "c.rsd.zst", {})
+    d = srbc.build_dataset([ep], tmp_path / "d.rsd.zst", {}, prefix="drop")   # only [k, T)
+    c, _ = dataset.load(str(tmp_path / "d.rsd.zst"))
+    assert d["frames"] == r["steps"] - 6 and list(c["step"]) == list(range(6, r["steps"]))
+    assert (c["task_id"] == 9).all() and np.array_equal(c["action"], a["action"][6:])
 
 
 def tiny_init(tmp_path, url) -> str:

@@ -12,6 +12,7 @@ import dataset
 import log_to_dataset
 import bridge_plan
 import steergen
+from cli import UserError
 
 Q0 = np.array([0.0, 1.0, 0.0, 0.0])           # gripper pointing down (wxyz)
 
@@ -84,11 +85,16 @@ def test_stage_matching_picks_the_documented_argmin():
     sub = [cand[i] for i in (0, 12, 23)]
     c3 = a["dist_to_go_m"][sub] + np.linalg.norm(a["eef_pos"][sub] - a["eef_pos"][src], axis=1)
     assert few["target"]["frame"] == sub[int(np.argmin(c3))]
-    # step-matched: same step in demo j of A and B, gripper open
-    sm = bridge_plan.plan(a, 10, steergen.Args(mode="step_matched", pairs="3-4,9-3", steps="0:12:4"))
+    # step-matched: same step in demo j of A and B, gripper as B's first command (9 closes at once)
+    sm = bridge_plan.plan(a, 10, steergen.Args(mode="step_matched", pairs="3-4,9-3,3-9", steps="0:12:4"))
     assert [(b["pair"], b["source"]["step"], b["target"]["step"]) for b in sm] == \
-        [([3, 4], k, k) for k in (0, 4, 8)] + [([9, 3], k, k) for k in (0, 4, 8)]
-    assert all(b["gripper"] == -1.0 and b["target"]["episode_id"] in (4000, 3000) for b in sm)
+        [([3, 4], k, k) for k in (0, 4, 8)] + [([9, 3], k, k) for k in (0, 4, 8)] + [([3, 9], k, k) for k in (0, 4, 8)]
+    assert [b["gripper"] for b in sm] == [-1.0] * 6 + [1.0] * 3
+    assert all(b["target"]["episode_id"] in (4000, 3000, 9000) for b in sm)
+    sm_open = bridge_plan.plan(a, 10, steergen.Args(mode="step_matched", pairs="3-9", steps="0:12:4", gripper="open"))
+    assert [b["gripper"] for b in sm_open] == [-1.0] * 3
+    with pytest.raises(UserError, match="--gripper"):
+        bridge_plan.plan(a, 10, steergen.Args(mode="step_matched", pairs="3-9", gripper="shut"))
 
 
 def test_cmi_and_random_selection_have_equal_size(tmp_path):
@@ -153,5 +159,6 @@ def test_real_bridges_resume_and_determinism(demos, tmp_path):
         assert s["step"][f0] == b["source"]["step"]
         assert np.all(s["task_id"][f0:f0 + s["episode_frame_count"][e]] == b["pair"][1])   # labelled with B
         assert np.array_equal(s["state_qpos"][f0], a["state_qpos"][b["source"]["frame"]])  # A's state, bit-exact
-        assert np.all(s["action"][f0:f0 + s["episode_frame_count"][e], 6] == -1.0)        # gripper open
+        grip = s["action"][f0:f0 + b["bridge_steps"], 6]                                 # the bridge's part
+        assert np.all(grip == (1.0 if b["pair"][1] == 9 else -1.0))      # closed into the stove, open into 3
     assert smeta["options"]["source"] == "steergen"

@@ -119,6 +119,15 @@ def ref(a: dict, e: int, f: int) -> dict:
     return {"episode": e, "episode_id": int(a["episode_id"][e]), "frame": f, "step": int(a["step"][f])}
 
 
+def bridge_gripper(a: dict, e: int, how: str) -> float:
+    """A step-matched bridge's gripper command into demo e: its first command (target) or -1 (open)."""
+    if how == "open":
+        return -1.0
+    if how != "target":
+        raise UserError(f"unknown --gripper {how!r} (target or open)")
+    return 1.0 if a["action"][int(a["episode_frame_start"][e]), 6] > 0 else -1.0
+
+
 def plan(a: dict, n_tasks: int, args) -> list[dict]:
     """Every bridge of the configuration, in a fixed order (pairs, then sources, then targets)."""
     demos = {t: [e for e in range(len(a["episode_id"])) if a["episode_task_id"][e] == t and a["episode_success"][e]]
@@ -137,7 +146,7 @@ def plan(a: dict, n_tasks: int, args) -> list[dict]:
                 for ea, eb in list(zip(demos[A], demos[B]))[:args.demo_pairs]:
                     fa, fb = (int(a["episode_frame_start"][e]) + k - int(a["episode_step_start"][e]) for e in (ea, eb))
                     if all(0 <= k - a["episode_step_start"][e] < a["episode_frame_count"][e] for e in (ea, eb)):
-                        add(A, B, ref(a, ea, fa), ref(a, eb, fb), -1.0)
+                        add(A, B, ref(a, ea, fa), ref(a, eb, fb), bridge_gripper(a, eb, args.gripper))
         elif args.mode == "stage_matched":
             if A not in OBJECT_OF_TASK or OBJECT_OF_TASK.get(B) != OBJECT_OF_TASK[A]:
                 continue

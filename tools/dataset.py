@@ -2,6 +2,7 @@
 
     .venv/bin/python tools/dataset.py runs/demos.rsd.zst          # summary on stdout
     .venv/bin/python -c 'import dataset; a, m = dataset.load("runs/demos.rsd.zst"); print(a["action"].shape)'
+    .venv/bin/python tools/dataset.py runs/srbc/round-00/srbc.rsd.zst --from-switch runs/srbc_after.rsd.zst
 
 A dataset file is one zstd frame (python `zstandard`, level LEVEL) holding an uncompressed
 zip: one `NAME.npy` member per array (numpy's own .npy format, like an .npz) and one
@@ -14,6 +15,7 @@ meta always has `format: "resteer-dataset"` and `format_version: 1`. See docs/da
 """
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import sys
@@ -114,10 +116,42 @@ def load(path: str) -> tuple[dict[str, np.ndarray], dict]:
         return decode(f.read())
 
 
+# ---------------------------------------------------------------------------- filters
+def from_switch(arrays: dict[str, np.ndarray], meta: dict) -> tuple[dict[str, np.ndarray], dict]:
+    """A copy keeping only each episode's frames from its last instruction change on (of a
+    switch rollout labelled [0, k) source and [k, T) target: the [k, T) part; an episode without
+    a change is kept whole). Arrays named episode_* / final_* are per episode, the rest per frame."""
+    ep_names = [n for n in arrays if n.startswith(("episode_", "final_"))]
+    starts, counts = arrays["episode_frame_start"].astype(np.int64), arrays["episode_frame_count"].astype(np.int64)
+    n_frames, tid = len(arrays["step"]), arrays["task_id"]
+    keep = np.zeros(n_frames, bool)
+    for s, c in zip(starts, counts):
+        change = np.nonzero(tid[s + 1:s + c] != tid[s:s + c - 1])[0]
+        keep[s + (change[-1] + 1 if len(change) else 0):s + c] = True
+    out = {}
+    for name, a in arrays.items():
+        if name in ep_names:
+            out[name] = a.copy()
+        elif len(a) != n_frames:
+            raise ValueError(f"array {name!r} has {len(a)} rows, not one per frame ({n_frames})")
+        else:
+            out[name] = a[keep]
+    new_counts = np.add.reduceat(keep.astype(np.int64), starts) if len(starts) else counts
+    out["episode_frame_count"] = new_counts.astype(arrays["episode_frame_count"].dtype)
+    out["episode_frame_start"] = (np.cumsum(new_counts) - new_counts).astype(arrays["episode_frame_start"].dtype)
+    first = out["episode_frame_start"].astype(np.int64)
+    out["episode_step_start"] = out["step"][first].astype(arrays["episode_step_start"].dtype)
+    m = dict(meta)
+    m["filters"] = list(meta.get("filters", [])) + [{"from_switch": True, "frames_in": int(n_frames),
+                                                     "frames_out": int(keep.sum())}]
+    return out, m
+
+
 # ---------------------------------------------------------------------------- summary
 @dataclass
 class Args:
-    path: str = ""      # dataset file to summarise
+    path: str = ""          # dataset file to summarise (or filter)
+    from_switch: str = ""   # write a copy with only each episode's frames from its last instruction change on
 
 
 def summary(arrays: dict[str, np.ndarray], meta: dict) -> list[str]:
@@ -145,6 +179,13 @@ def main(args: Args) -> int:
         arrays, meta = load(args.path)
     except (OSError, ValueError) as e:
         raise SystemExit(f"error: {args.path}: {e}") from None
+    if args.from_switch:
+        try:
+            arrays, meta = from_switch(arrays, meta)
+        except (KeyError, ValueError) as e:
+            raise SystemExit(f"error: {args.path}: cannot filter: {e}") from None
+        meta["filters"][-1]["input_sha256"] = hashlib.sha256(Path(args.path).read_bytes()).hexdigest()
+        save(args.from_switch, arrays, meta)
     print("\n".join(summary(arrays, meta)))
     return 0
 
@@ -153,4 +194,6 @@ if __name__ == "__main__":
     import argparse
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("path", help="dataset file (" + SUFFIX + ")")
+    p.add_argument("--from-switch", default="", metavar="OUT",
+                   help="write OUT: only each episode's frames from its last instruction change on")
     sys.exit(main(Args(**vars(p.parse_args()))))

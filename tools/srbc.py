@@ -16,7 +16,9 @@
    the smallest repeat indices. The kept set is a pure function of the per-key outcomes, which
    are deterministic (layout seed from the key and seed + round, policy noise per state).
 3. Label: a kept episode's frames carry their observation's instruction, i.e. [0, k) the source
-   and [k, T) the target (checked); dataset source tag `srbc`.
+   and [k, T) the target (checked); dataset source tag `srbc`. --prefix drop keeps only [k, T):
+   re-learning the policy's own [0, k) at weight 15 round after round amplifies its drift (it
+   slowed ReSteer-X's stove approach each round, docs/results.md).
 4. Mix --total episodes from the pools (--ratio eval:cmi, --mix random|stratified|balanced over
    --strata; a pool's shortfall is filled from the other episodes) -> round-NN/srbc.rsd.zst.
 5. Fine-tune (tools/train_bc.py, --init) on --train-data plus the SRBC set at --srbc-weight.
@@ -79,6 +81,7 @@ class Args:
     strata: str = "pair"           # strata of stratified/balanced: pair (source, target), config (+ k), target
     ratio: str = "1:1"             # eval:cmi shares of the SRBC set
     total: int = 2000              # episodes in the SRBC set
+    prefix: str = "keep"           # keep: [0, k) frames labelled with the source (the paper); drop: only [k, T)
     accumulate: bool = True        # round r mixes the episodes of rounds 0..r (D <- D u D_succ)
     init: str = ""                 # policy checkpoint fine-tuned in round 0 (the SteerGen policy)
     collect_checkpoint: str = ""   # round 0's collecting policy ("" = --init); later rounds: the previous result
@@ -260,8 +263,9 @@ def collect(args: Args, sel: dict, rdir: Path, rnd: int, checkpoint: str) -> dic
 
 
 # ---------------------------------------------------------------------------- 3. labels, 5. fine-tune
-def build_dataset(episodes: list[dict], path: Path, meta_extra: dict) -> dict:
-    """The episodes' logs as one `srbc` dataset; checks frames before k carry the source, from k on the target."""
+def build_dataset(episodes: list[dict], path: Path, meta_extra: dict, prefix: str = "keep") -> dict:
+    """The episodes' logs as one `srbc` dataset; checks frames before k carry the source, from k on
+    the target; prefix "drop" then keeps only the frames from k on."""
     eps = sorted(episodes, key=lambda e: e["log"])      # the converter's order
     arrays, meta = log_to_dataset.convert(log_to_dataset.Args(inputs=[e["log"] for e in eps], source="srbc",
                                                               only_success=True))
@@ -274,6 +278,8 @@ def build_dataset(episodes: list[dict], path: Path, meta_extra: dict) -> dict:
         if not np.array_equal(tid, want):
             raise UserError(f"{e['log']}: frame labels do not switch from {e['source']} to {e['target']} at {e['k']}")
     meta["srbc"] = meta_extra
+    if prefix == "drop":
+        arrays, meta = dataset.from_switch(arrays, meta)
     dataset.save(str(path), arrays, meta)
     return {"episodes": len(eps), "frames": int(len(arrays["step"])), "sha256": sha256(path)}
 
@@ -306,6 +312,8 @@ def main(args: Args) -> dict:
         raise UserError("--stop-after select|collect|mix")
     if args.mix not in ("random", "stratified", "balanced") or args.strata not in ("pair", "target", "config"):
         raise UserError("--mix random|stratified|balanced, --strata pair|target|config")
+    if args.prefix not in ("keep", "drop"):
+        raise UserError("--prefix keep|drop")
     try:
         ratio = dict(zip(POOLS, (float(x) for x in args.ratio.split(":"))))
     except ValueError:
@@ -344,7 +352,8 @@ def main(args: Args) -> dict:
         mixm = {"format": "resteer-srbc-mix", "format_version": FORMAT_VERSION, "config": config, "round": rnd,
                 "pools": report, "episodes": chosen}
         mixm["dataset"] = build_dataset(chosen, rdir / "srbc.rsd.zst", {"config": config, "round": rnd,
-                                                                        "format_version": FORMAT_VERSION})
+                                                                        "format_version": FORMAT_VERSION},
+                                        args.prefix)
         write_json(rdir / "mix.json", mixm)
         if last and args.stop_after == "mix":
             break

@@ -1,6 +1,7 @@
 """Steerability scores from rollout records; heatmaps; side-by-side comparison.
 
     .venv/bin/python tools/steer_scores.py results/base/summary.json results/resteer/summary.json
+    .venv/bin/python tools/steer_scores.py base=a/summary.json ReSteer=b/summary.json    # labelled columns
 
 As a command it compares summaries: a markdown table of steerability (j != i and
 incl. j = i), per source task and per switch step, with differences and standard
@@ -137,7 +138,7 @@ def plots(summary: dict, out_dir: str) -> list[str]:
 
 @dataclass
 class Args:
-    summaries: list[str] = field(default_factory=list)  # summary.json files to compare (first = baseline)
+    summaries: list[str] = field(default_factory=list)  # [LABEL=]summary.json files to compare (first = baseline)
 
 
 def compare(summaries: list[dict], names: list[str]) -> str:
@@ -165,8 +166,14 @@ def main(args: Args) -> int:
     from cli import UserError
     if not args.summaries:
         raise UserError("give one or more summary.json files")
-    loaded = []
+    loaded, names = [], []
     for p in args.summaries:
+        label, eq, rest = p.partition("=")
+        if eq and "/" not in label:
+            p = rest
+        else:       # no label: the summary's directory name
+            label = p.rsplit("/", 2)[-2] if "/" in p else p
+        names.append(label)
         try:
             s = json.loads(open(p).read())
         except (OSError, ValueError) as e:
@@ -174,7 +181,7 @@ def main(args: Args) -> int:
         if s.get("format") != "resteer-eval-summary":
             raise UserError(f"{p} is not an evaluation summary")
         loaded.append(s)
-    print(compare(loaded, [p.rsplit("/", 2)[-2] if "/" in p else p for p in args.summaries]))
+    print(compare(loaded, names))
     return 0
 
 
@@ -182,7 +189,7 @@ if __name__ == "__main__":
     import argparse
     from cli import UserError
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("summaries", nargs="+", help="summary.json files; the first is the baseline")
+    p.add_argument("summaries", nargs="+", help="[LABEL=]summary.json files; the first is the baseline")
     try:
         sys.exit(main(Args(p.parse_args().summaries)))
     except UserError as e:

@@ -17,7 +17,10 @@ command skips finished bridges (bridge i of the plan always runs in env i % n_en
 run gives the same manifest and dataset bytes). stdout: a per-pair table, the dataset path.
 
 - step_matched: demo j of A and demo j of B (j < --demo-pairs) at the same step k (--steps);
-  gripper open (-1). stage_matched: the source is the first frame of A's carry segment, a target is
+  gripper as B's first command (--gripper target): closed (+1) into the tasks that push, press or
+  pull with closed fingers (drawers, plate, stove), open (-1) into the pick tasks. --gripper open
+  keeps it open always (the bridges before 2026-12-13: into the stove they taught "open fingers,
+  creep toward the knob", which the stove demos never do). stage_matched: the source is the first frame of A's carry segment, a target is
   one of <= --max-candidates frames (evenly spread) of B's carry segments, chosen by
   argmin dist_to_go_m + |eef_B - eef_A|; pairs only where A and B carry the same object
   (OBJECT_OF_TASK: bowl 1, 3, 4, 5; cream cheese 6; bottle 7, 8); gripper closed (+1), first
@@ -77,6 +80,7 @@ class Args:
     pairs: str = "all"                 # "all" or a comma list of A-B task ids, e.g. "3-4,4-3"
     steps: str = "0:50"                # step_matched: steps, start:stop[:stride] or a comma list
     demo_pairs: int = 1                # step_matched: demo j of A -> demo j of B for j < this
+    gripper: str = "target"            # step_matched bridge gripper: target (B's first command) or open (always)
     max_candidates: int = 50           # stage_matched: candidate target frames per (source, B)
     grasp_opening_m: float = 0.003     # a closed run is a grasp if the pads stay this far apart
     follow_target: bool = False        # after a kept bridge run B's expert; keep only if B succeeds
@@ -123,9 +127,10 @@ class Job:
         self.W = waypoints(b["waypoints"]["start"][:3], b["waypoints"]["start"][3:], b["waypoints"]["end"][:3],
                            b["waypoints"]["end"][3:], args.max_pos_m, args.max_quat)
         self.W[0] = b["waypoints"]["start"]
-        self.phase = "close" if b["gripper"] > 0 and args.close_steps > 0 else "track"
+        carry = args.mode == "stage_matched"     # the fingers hold A's object: close on it, check it stays
+        self.phase = "close" if carry and args.close_steps > 0 else "track"
         self.i, self.k, self.n_bridge, self.n_follow, self.answered = 1, 0, 0, 0, -1
-        self.obj = OBJECT_OF_TASK.get(b["pair"][0]) if b["gripper"] > 0 else None
+        self.obj = OBJECT_OF_TASK.get(b["pair"][0]) if carry else None
         self.grip0 = None
         self.result: dict = {}
         self.expert = Expert()
