@@ -43,11 +43,12 @@ def record(sim, channel=OBS, lcm_type=observation_t):
     return seen
 
 
-def checked_switch(seen, new):
+def checked_switch(seen, new, realtime=False):
     """The step k at which `new` came into force, checking the switch rule on the observations:
     every step < k carries the old instruction, the (re-published) observation of step k the new one
     with instruction_step k and an empty queue, and the next step too; its action was computed
-    under the new instruction (the old queue was dropped)."""
+    under the new instruction (the old queue was dropped). In real time a chunk that arrives after
+    the control period leaves stall steps first (the arm held: no motion), then that action."""
     i = next(i for i, o in enumerate(seen) if o.instruction == new)
     k = seen[i].step
     assert seen[i].instruction_step == k and seen[i].queued_actions == 0
@@ -55,6 +56,8 @@ def checked_switch(seen, new):
     after = [o for o in seen[i:] if o.instruction_step == k]
     assert after[-1].step > k and all(o.instruction == new for o in after)
     nxt = next(o for o in after if o.step == k + 1)
+    while realtime and not any(nxt.last_action[:6]):     # a stall: the next executed action is the first
+        nxt = next(o for o in after if o.step == nxt.step + 1)
     expected = Expert().chunk_for(seen[i]).actions[0]  # a fresh script, as the expert starts on a switch
     assert np.allclose(nxt.last_action, expected, atol=1e-6), (nxt.last_action, expected)
     return k
@@ -107,8 +110,8 @@ def test_schedule_predicate_trigger_fires_at_the_first_step_it_holds(tmp_path):
         sim.reset(0, seed=3, instruction=TASKS[STOVE], step_limit=300, stop_on_success=TASKS[BOWL])
         sim.wait(lambda: seen and seen[-1].episode_over, "the episode to end", 30)
         fired = finish(p)
-    k0 = checked_switch(seen, TASKS[DRAWER])
-    k1 = checked_switch(seen, TASKS[BOWL])
+    k0 = checked_switch(seen, TASKS[DRAWER], realtime=True)
+    k1 = checked_switch(seen, TASKS[BOWL], realtime=True)
     assert [(f["entry"], f["instruction"]) for f in fired] == [(0, TASKS[DRAWER]), (1, TASKS[BOWL])]
     assert [f["step"] for f in fired] == [k0, k1] and fired[0]["trigger_step"] == k0 <= 1
     # the drawer predicate first held at s (first_success_step under the drawer instruction) ...
@@ -187,7 +190,7 @@ def test_interactive_in_tmux_switches_at_the_next_step(tmp_path):
         finally:
             subprocess.run(["tmux", "-S", sock, "kill-server"], capture_output=True, env=env)
     assert rc_file.read_text().strip() == "0"
-    assert checked_switch(seen, TASKS[STOVE]) == k
+    assert checked_switch(seen, TASKS[STOVE], realtime=True) == k
     assert [(m.text, m.env_id, m.apply_at_step, m.source) for m in sent] == \
         [(TASKS[STOVE], 0, -1, instruction_t.OPERATOR)], "the unknown instruction was never published"
 
