@@ -20,9 +20,10 @@ run gives the same manifest and dataset bytes). stdout: a per-pair table, the da
   gripper as B's first command (--gripper target): closed (+1) into the tasks that push, press or
   pull with closed fingers (drawers, plate, stove), open (-1) into the pick tasks. --gripper open
   keeps it open always (the bridges before 2026-12-13: into the stove they taught "open fingers,
-  creep toward the knob", which the stove demos never do). stage_matched: the source is the first frame of A's carry segment, a target is
-  one of <= --max-candidates frames (evenly spread) of B's carry segments, chosen by
-  argmin dist_to_go_m + |eef_B - eef_A|; pairs only where A and B carry the same object
+  creep toward the knob", which the stove demos never do).
+- stage_matched: the source is the first frame of A's carry segment, a target is one of
+  <= --max-candidates frames (evenly spread) of B's carry segments, chosen by argmin
+  dist_to_go_m + |eef_B - eef_A|; pairs only where A and B carry the same object
   (OBJECT_OF_TASK: bowl 1, 3, 4, 5; cream cheese 6; bottle 7, 8); gripper closed (+1), first
   --close-steps steps holding still so the fingers close on the object.
 - carry segment = the first run of closing actions whose pads are > --grasp-opening-m apart 8
