@@ -272,6 +272,8 @@ def test_from_switch_keeps_each_episodes_frames_from_its_instruction_change(tmp_
     assert res.returncode == 0 and "frames\t5" in res.stdout
     back, bm = dataset.load(str(tmp_path / "after.rsd.zst"))
     assert back["step"].tolist() == [4, 5, 0, 1, 2] and len(bm["filters"][0]["input_sha256"]) == 64
+    with pytest.raises(ValueError, match="no frame"):                     # keep_frames never empties an episode
+        dataset.keep_frames(arrays, np.arange(9) < 6)
     bad = dict(arrays, action=arrays["action"][:5])
     with pytest.raises(ValueError, match="not one per frame"):
         dataset.from_switch(bad, meta)

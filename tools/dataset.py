@@ -117,32 +117,47 @@ def load(path: str) -> tuple[dict[str, np.ndarray], dict]:
 
 
 # ---------------------------------------------------------------------------- filters
-def from_switch(arrays: dict[str, np.ndarray], meta: dict) -> tuple[dict[str, np.ndarray], dict]:
-    """A copy keeping only each episode's frames from its last instruction change on (of a
-    switch rollout labelled [0, k) source and [k, T) target: the [k, T) part; an episode without
-    a change is kept whole). Arrays named episode_* / final_* are per episode, the rest per frame."""
-    ep_names = [n for n in arrays if n.startswith(("episode_", "final_"))]
-    starts, counts = arrays["episode_frame_start"].astype(np.int64), arrays["episode_frame_count"].astype(np.int64)
-    n_frames, tid = len(arrays["step"]), arrays["task_id"]
-    keep = np.zeros(n_frames, bool)
-    for s, c in zip(starts, counts):
-        change = np.nonzero(tid[s + 1:s + c] != tid[s:s + c - 1])[0]
-        keep[s + (change[-1] + 1 if len(change) else 0):s + c] = True
+def keep_frames(arrays: dict[str, np.ndarray], keep: np.ndarray) -> dict[str, np.ndarray]:
+    """A copy with the frames where `keep` (one bool per frame) holds; every episode must keep at
+    least one. Arrays named episode_* / final_* are per episode (copied), the rest per frame;
+    episode_frame_start / _count / _step_start are re-computed."""
+    n_frames = len(arrays["step"])
+    starts = arrays["episode_frame_start"].astype(np.int64)
+    if keep.shape != (n_frames,):
+        raise ValueError(f"keep mask of shape {keep.shape} for {n_frames} frames")
     out = {}
     for name, a in arrays.items():
-        if name in ep_names:
+        if name.startswith(("episode_", "final_")):
             out[name] = a.copy()
         elif len(a) != n_frames:
             raise ValueError(f"array {name!r} has {len(a)} rows, not one per frame ({n_frames})")
         else:
             out[name] = a[keep]
-    new_counts = np.add.reduceat(keep.astype(np.int64), starts) if len(starts) else counts
-    out["episode_frame_count"] = new_counts.astype(arrays["episode_frame_count"].dtype)
-    out["episode_frame_start"] = (np.cumsum(new_counts) - new_counts).astype(arrays["episode_frame_start"].dtype)
-    first = out["episode_frame_start"].astype(np.int64)
-    out["episode_step_start"] = out["step"][first].astype(arrays["episode_step_start"].dtype)
+    counts = np.add.reduceat(keep.astype(np.int64), starts) if len(starts) else starts
+    if (counts == 0).any():
+        raise ValueError("an episode would keep no frame")
+    out["episode_frame_count"] = counts.astype(arrays["episode_frame_count"].dtype)
+    out["episode_frame_start"] = (np.cumsum(counts) - counts).astype(arrays["episode_frame_start"].dtype)
+    if "episode_step_start" in arrays:
+        first = out["episode_frame_start"].astype(np.int64)
+        out["episode_step_start"] = out["step"][first].astype(arrays["episode_step_start"].dtype)
+    return out
+
+
+def from_switch(arrays: dict[str, np.ndarray], meta: dict) -> tuple[dict[str, np.ndarray], dict]:
+    """A copy keeping only each episode's frames from its last instruction change on (of a
+    switch rollout labelled [0, k) source and [k, T) target: the [k, T) part; an episode without
+    a change is kept whole). The final_* arrays and dist_to_go_m stay right: the ends do not move."""
+    starts, counts = arrays["episode_frame_start"].astype(np.int64), arrays["episode_frame_count"].astype(np.int64)
+    tid = arrays["task_id"]
+    keep = np.zeros(len(arrays["step"]), bool)
+    for s, c in zip(starts, counts):
+        change = np.nonzero(tid[s + 1:s + c] != tid[s:s + c - 1])[0]
+        keep[s + (change[-1] + 1 if len(change) else 0):s + c] = True
+    out = keep_frames(arrays, keep)
     m = dict(meta)
-    m["filters"] = list(meta.get("filters", [])) + [{"from_switch": True, "frames_in": int(n_frames),
+    m["counts"] = dict(meta.get("counts", {}), frames=int(keep.sum()))
+    m["filters"] = list(meta.get("filters", [])) + [{"from_switch": True, "frames_in": int(len(keep)),
                                                      "frames_out": int(keep.sum())}]
     return out, m
 

@@ -152,9 +152,7 @@ def first_snippet(src: str, dst: str, n_frames: int) -> dict:
     m = rel < keep[a["episode"]]
     cut = count > n_frames                      # these end at the observation of frame n_frames
     fin = (start + n_frames)[cut]
-    out = {k: (v if k.startswith(("episode_", "final_")) else v[m]).copy() for k, v in a.items()}
-    out["episode_frame_count"] = keep.astype(a["episode_frame_count"].dtype)
-    out["episode_frame_start"] = np.concatenate([[0], np.cumsum(keep)[:-1]]).astype(start.dtype)
+    out = dataset.keep_frames(a, m)
     for k in [k for k in a if k.startswith("final_")]:
         out[k][cut] = a[k[len("final_"):]][fin]
     out["episode_task_id"][cut] = a["task_id"][fin]
