@@ -191,7 +191,8 @@ def summary(arrays: dict[str, np.ndarray], meta: dict) -> list[str]:
 
 def main(args: Args) -> int:
     try:
-        arrays, meta = load(args.path)
+        data = Path(args.path).read_bytes()
+        arrays, meta = decode(data)
     except (OSError, ValueError) as e:
         raise SystemExit(f"error: {args.path}: {e}") from None
     if args.from_switch:
@@ -199,7 +200,7 @@ def main(args: Args) -> int:
             arrays, meta = from_switch(arrays, meta)
         except (KeyError, ValueError) as e:
             raise SystemExit(f"error: {args.path}: cannot filter: {e}") from None
-        meta["filters"][-1]["input_sha256"] = hashlib.sha256(Path(args.path).read_bytes()).hexdigest()
+        meta["filters"][-1]["input_sha256"] = hashlib.sha256(data).hexdigest()
         save(args.from_switch, arrays, meta)
     print("\n".join(summary(arrays, meta)))
     return 0
