@@ -28,14 +28,19 @@ stove-front region and the arm cannot reach the plate's +x side at the goal's y 
 the closed fingers first push the cheese ~7 cm -x out of the way, then push the plate from its -y face
 diagonally (-x, +y; the pads' friction drags it sideways) straight into the region, re-aiming every step
 at the goal from the measured plate position; the hand is tilted ~14 deg (fingertips toward -y) for
-this push so the forearm stays clear of the cabinet when the cabinet is laid out close.
+this push so the forearm stays clear of the cabinet when the cabinet is laid out close.  Made for
+imitation: the transit from the cheese to the plate runs 10 cm above the push height (a policy that
+descends early still clears the 16 mm plate), and each push starts at a random height up to 12-15 mm
+above its push height and descends while pushing, so the demos show the height correction a policy
+needs (pads that push too high ride over the plate rim or tip the cheese: the base policy's failures).
 
 Randomization (demonstration variety): if state contains "rng" (a numpy Generator, seeded per episode by
 the caller) the phase list is built with random knobs, drawn once at build time in a fixed order, and
 every step then draws action noise from the same rng, so the same rng seed gives the same episode:
   - approach / contact offsets: bowl grasp point along the wall +-1.5 cm, drawer hook along the handle
     +-1.2 cm, cream cheese grasp +-1 cm (x) / +-3 mm (y) / +-4 mm (z), bottle neck height +-8 mm, push
-    contact points and the plate's goal point (+-5 / +-7 mm), place targets (+-4 mm rack .. +-1.5 cm);
+    contact points and the plate's goal point (+-5 / +-7 mm), push start heights (0-12 / 0-15 mm),
+    place targets (+-4 mm rack .. +-1.5 cm);
   - pre-grasp / pre-contact height 9-15 cm, carry heights +-2 cm, retreat length +-20 %;
   - per-phase speed: vmax and gain each x U(0.7, 1.3) (contact phases x U(0.85, 1.15); the long
     open_top_drawer_put_bowl_inside task x U(0.9, 1.3) so it always ends within 300 steps);
@@ -52,7 +57,7 @@ task, episode = script incl. retreat + 10 settle steps; success = the task predi
                                        succ  steps     succ  steps
     open_middle_drawer                 50/50  119      50/50  122
     open_top_drawer_put_bowl_inside    50/50  252      50/50  243   (max 262 steps)
-    push_plate_to_front_of_stove       50/50  179      50/50  181
+    push_plate_to_front_of_stove       50/50  194      50/50  195
     put_bowl_on_plate                  50/50  146      50/50  149
     put_bowl_on_stove                  50/50  175      50/50  179
     put_bowl_on_top_of_cabinet         50/50  183      50/50  190
@@ -352,6 +357,10 @@ def push_plate_phases(K):
     CX = -0.128                                    # cheese centre x after its push (+x face < -0.098)
     cdy = K.u(-0.008, 0.008, 0.0)
     CG = 0.03 + 0.015                              # cheese centre -> pusher centre (x)
+    LIFT = 0.10                                    # transit height over Z: early descents still clear the plate
+    DZ = K.u(0.0, 0.012, 0.0)                      # the push starts this high and descends to Z while pushing
+                                                   # (demos of the height correction: pads too high ride over the rim)
+    DZ_CHEESE = K.u(0.0, 0.015, 0.0)               # likewise for the cheese push (the box is 36 mm tall)
     def ch_behind(o, s):
         c = obj(o, "cream_cheese"); return np.array([c[0] + CG + 0.008, c[1] + cdy, Z])
     def ch_push(o, s):
@@ -370,15 +379,16 @@ def push_plate_phases(K):
     return [
         Phase(lambda o, s: (o["eef_pos"], Y, CLOSE), steps=K.i(3, 7, 5)),
         Phase(lambda o, s: (ch_behind(o, s) + [0, 0, K.above * 0.7], Y, CLOSE), tol=0.015, vmax=0.7),
-        Phase(lambda o, s: (ch_behind(o, s), Y, CLOSE), tol=0.009, vmax=0.4, max_steps=30, fine=True),
+        Phase(lambda o, s: (ch_behind(o, s) + [0, 0, DZ_CHEESE], Y, CLOSE), tol=0.009, vmax=0.4, max_steps=30,
+              fine=True),
         Phase(lambda o, s: (ch_push(o, s), Y, CLOSE), vmax=0.35, max_steps=50, fine=True,
               done=lambda o, s, e: obj(o, "cream_cheese")[0] <= CX + 0.003),
-        Phase(lambda o, s: (anchored(s, "p", lambda: o["eef_pos"].copy()) + [0.01, 0, 0.05], Y, CLOSE),
-              tol=0.015, max_steps=20),
-        Phase(lambda o, s: (pl_behind(o, s, 0.014) + [0, 0, 0.05], YT, CLOSE), tol=0.015, vmax=0.7),
-        Phase(lambda o, s: (pl_behind(o, s, 0.012) + [0, 0, 0.03], YT, CLOSE), tol=0.006, vmax=0.4, max_steps=20,
+        Phase(lambda o, s: (anchored(s, "p", lambda: o["eef_pos"].copy()) + [0.01, 0, LIFT], Y, CLOSE),
+              tol=0.015, max_steps=25),
+        Phase(lambda o, s: (pl_behind(o, s, 0.014) + [0, 0, LIFT], YT, CLOSE), tol=0.015, vmax=0.7),
+        Phase(lambda o, s: (pl_behind(o, s, 0.012) + [0, 0, 0.03], YT, CLOSE), tol=0.006, vmax=0.4, max_steps=30,
               fine=True),
-        Phase(lambda o, s: (pl_behind(o, s), YT, CLOSE), tol=0.009, vmax=0.4, max_steps=30, fine=True),
+        Phase(lambda o, s: (pl_behind(o, s) + [0, 0, DZ], YT, CLOSE), tol=0.009, vmax=0.4, max_steps=30, fine=True),
         Phase(lambda o, s: (pl_push(o, s), YT, CLOSE), vmax=0.35, max_steps=90, fine=True, done=at_goal),
         Phase(lambda o, s: (anchored(s, "p", lambda: o["eef_pos"].copy()) + [0, -0.02, 0.1], Y, CLOSE),
               tol=0.02, max_steps=30),
