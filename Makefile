@@ -80,10 +80,10 @@ $(BUILD)/zero-client: bench/zero_client.cc $(BUILD)/.lcmgen $(BUILD)/.apt
 test: all
 	$(NETNS) $(PY) -m pytest -q tests
 
-# the main job: quick-protocol steerability of the bundled base and ReSteer checkpoints side by side
+# the main job: quick-protocol steerability of the bundled base, ReSteer and ReSteer-X side by side
 demo: all
-	@$(NETNS) $(PY) tools/compare_policies.py --checkpoints ckpt/base/policy,ckpt/resteer/policy \
-	  --labels base,ReSteer --out runs/demo
+	@$(NETNS) $(PY) tools/compare_policies.py --checkpoints ckpt/base/policy,ckpt/resteer/policy,ckpt/resteer_x/policy \
+	  --labels base,ReSteer,ReSteer-X --out runs/demo
 
 # a scripted pick-and-place through the daemon, predicates per step, rendered frames
 demo-scripted: all

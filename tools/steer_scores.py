@@ -144,14 +144,14 @@ class Args:
 def compare(summaries: list[dict], names: list[str]) -> str:
     f = lambda x: "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.3f}"  # noqa: E731
     base = summaries[0]
-    head = "| metric | " + " | ".join(names) + " | " + " | ".join(f"Δ {n}" for n in names[1:]) + " |"
-    lines = [head, "|---" * (1 + 2 * len(names) - 1) + "|"]
+    cols = ["metric", *names, *(f"Δ {n}" for n in names[1:])]
+    lines = ["| " + " | ".join(cols) + " |", "|---" * len(cols) + "|"]
 
     def row(label, get, se=None):
         vals = [get(s) for s in summaries]
         cell = [f"{f(v)}" + (f" ± {f(se(s))}" if se else "") for v, s in zip(vals, summaries)]
         d = [f"{v - vals[0]:+.3f}" if v is not None and vals[0] is not None else "-" for v in vals[1:]]
-        lines.append(f"| {label} | " + " | ".join(cell) + " | " + " | ".join(d) + " |")
+        lines.append("| " + " | ".join([label, *cell, *d]) + " |")
     row("steerability (j != i)", lambda s: s["steerability_score"], lambda s: s["steerability_score_se"])
     row("incl. j = i", lambda s: s["score_incl_same_task"], lambda s: s["score_incl_same_task_se"])
     row("single-task success", lambda s: s["single_task_success"])
