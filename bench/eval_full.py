@@ -14,11 +14,17 @@ rollouts (grasps, pushes, drawers) cost more per mj_step, so the daemon also rep
 its physics threads spent in the substeps (mj_step1/mj_step2 + controller; its exit line):
 physics_cpu_s / threads is the wall time of this run's own physics on the cores, and
 fraction_of_own_physics = that / wall time (what the evaluator, bus and policy cost on top).
+The raw ceiling on the states the rollouts visit: after the run, --replay-cells rollouts of the
+same checkpoint are recorded and replayed by `resteer-sim --bench-replay` (bench/physics_replay.py:
+every logged state restored, its control step timed with the controller and as bare mj_step);
+raw/full of that replay x the run's own physics = the wall time of bare mj_step on this run's
+states (ceiling_rollout_states_s), and fraction_of_ceiling_rollout_states = that / wall time.
 --repeats 1 runs a tenth of the grid; the table also extrapolates to 10 repeats.
 Resumable (the evaluator resumes); the wall time counts only this run's rollouts.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import re
 import subprocess
@@ -32,6 +38,9 @@ sys.path.insert(0, str(ROOT / "tools"))
 import evaluate  # noqa: E402
 import lcmlog  # noqa: E402
 
+sys.path.insert(0, str(ROOT / "bench"))
+import physics_replay  # noqa: E402
+
 SUBSTEPS = 25
 
 
@@ -44,6 +53,7 @@ class Args:
     threads: int = 2                       # sim physics threads
     gather_ms: float = 10.0                # policy process: batch observations arriving within this window
     raw_steps: int = 40000                 # mj_step calls per raw measurement process
+    replay_cells: int = 12                 # rollouts recorded and replayed for the rollout-state ceiling (0 = skip)
     url: str = "udpm://239.255.76.67:7971?ttl=0"  # private bus
 
 
@@ -102,6 +112,15 @@ def main(args: Args) -> dict:
                     "raw_us_per_control_step": SUBSTEPS * 1e6 / (raw / args.threads),
                     "own_physics_wall_s": phys / args.threads,
                     "fraction_of_own_physics": phys / args.threads / wall})
+        if args.replay_cells:   # bare mj_step's share of the physics on real rollout states
+            with contextlib.redirect_stdout(sys.stderr):    # stdout: only this bench's table
+                rp = physics_replay.main(physics_replay.Args(out=str(out / "replay"), checkpoint=args.checkpoint,
+                                                             cells=args.replay_cells, variants="baseline", rounds=1))
+            v = rp["variants"]["baseline"]
+            share = v["raw_us_per_control_step"] / v["full_us_per_control_step"]
+            res.update({"replay_control_steps": rp["pairs"], "replay_raw_share_of_physics": share,
+                        "ceiling_rollout_states_s": phys / args.threads * share,
+                        "fraction_of_ceiling_rollout_states": phys / args.threads * share / wall})
     print("| measure | value |\n|---|---|")
     for k, v in res.items():
         print(f"| {k} | {v:.3f} |" if isinstance(v, float) else f"| {k} | {v} |")

@@ -40,7 +40,11 @@ def test_smoke_loop_end_to_end_then_rerun_skips_everything(tmp_path, capsys):
         c = json.loads((out / f"cmi_{lb}" / "cmi_summary.json").read_text())["overall"]["cmi_normalized"]
         row = [x for x in md.splitlines() if x.startswith(f"| {name} | ") and " ± " in x]   # the main table
         assert len(row) == 1 and f"{s['steerability_score']:.3f} ± " in row[0] and f"| {c:.3f} |" in row[0]
-        assert s["num_rollouts"] == 16                      # 2 sources x 2 targets x k in {0, 10} x 2 repeats
+        # 2 sources x 2 targets x k in {0, 10} x 2 repeats (base, SRBC) or 1 repeat (--side-repeats)
+        assert s["num_rollouts"] == (16 if lb in ("base", "srbc") else 8)
+    assert "Rollouts per cell: 2 for base and +SteerGen+SRBC, 1 for the other checkpoints" in md
+    demos, _ = dataset.load(str(out / "demos.rsd.zst"))     # 2 tasks x 4 + 2 extra stove demos (--extra-demos)
+    assert len(demos["episode_id"]) == 10 and (out / "demos_extra0" / "manifest.json").exists()
     assert "H2: Pearson r" in md and "| **total** |" in md and "--preset smoke" in md
     # the chain of checkpoints: base -> SteerGen -> SRBC; base -> CAST-style; co-training weights
     info = lambda p: json.loads((out / p / "config.json").read_text())["info"]  # noqa: E731
@@ -71,5 +75,7 @@ def test_smoke_loop_end_to_end_then_rerun_skips_everything(tmp_path, capsys):
     assert (out / "results.md").read_text() == md
     with pytest.raises(UserError, match="another configuration"):
         resteer_loop.main(resteer_loop.Args(preset="smoke", out=str(out), base_steps=1000))
+    with pytest.raises(UserError, match="extra-demos"):
+        resteer_loop.main(resteer_loop.Args(preset="smoke", out=str(tmp_path / "y"), extra_demos="turn_on_stove:2"))
     with pytest.raises(UserError, match="preset"):
         resteer_loop.main(resteer_loop.Args(preset="huge", out=str(tmp_path / "x")))

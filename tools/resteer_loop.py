@@ -2,23 +2,26 @@
 
     make resteer           # = the quick preset inside the netns wrapper (<= 20 min here)
     .venv/bin/python tools/resteer_loop.py --preset smoke --out runs/resteer_smoke     # ~2 min, for the test
-    .venv/bin/python tools/resteer_loop.py --preset full --write-docs                  # paper scale, docs/results.md
+    .venv/bin/python tools/resteer_loop.py --preset full --write-docs      # paper scale, docs/results/resteer_full.md
 
 Orchestration only: every stage calls an existing tool in-process (collect_demos, log_to_dataset,
 train_bc, evaluate, cmi, steergen, srbc), with a private sim daemon on a private udpm URL (ttl=0)
 and tools/serve_policy.py started per evaluation. Stages, all outputs under --out:
-demos (demos/, demos.rsd.zst) · base (base/policy) · eval_base · cmi_base (states.lcmlog = the first
---states-per-task demo episodes of each task concatenated; the same log scores every checkpoint) ·
-steergen (step-matched bridges at steps 0:50:--sg-stride with --follow-target, selected by the base's
-low-CMI tuples) · ft_steergen (--init base, demos:1,steergen:3) · eval/cmi · srbc (tools/srbc.py on
-eval_steergen, pair band, init and collect = the SteerGen policy, demos:1,steergen:3 + SRBC at 15;
-the smoke preset collects with the scripted expert instead, --srbc-policy) ·
-eval/cmi · cast (CAST-style: the selected bridges cut to their first --snippet-frames frames, fine-tuned
-from base on demos:1,cast:3) · eval/cmi · with --sg-random 1 also a random SteerGen subset of the same
-size (H3) · results (results.md: scores ± SE, k = 0 success, CMI, curves, figures, stage wall times,
-Pearson r of CMI vs steerability with a scatter plot). A stage whose output is complete is skipped
-(the tools resume themselves otherwise); config.json holds the resolved presets (a rerun with other
-values is refused), stages.json every stage's wall time (both atomic). stdout: the results table.
+demos (demos/ and the --extra-demos sets demos_extra<i>/ -> demos.rsd.zst) · base (base/policy) ·
+eval_base · cmi_base (states.lcmlog = the first --states-per-task demo episodes of each task
+concatenated; the same log scores every checkpoint) · steergen (step-matched bridges at steps
+0:50:--sg-stride with --follow-target, selected by the base's low-CMI tuples) · ft_steergen
+(--init base, demos:1,steergen:3) · eval/cmi · srbc (tools/srbc.py on eval_steergen, pair band,
+init and collect = the SteerGen policy, demos:1,steergen:3 + SRBC at 15; the smoke preset collects
+with the scripted expert instead, --srbc-policy) · eval/cmi · cast (CAST-style: the selected bridges
+cut to their first --snippet-frames frames, fine-tuned from base on demos:1,cast:3) · eval/cmi ·
+with --sg-random 1 also a random SteerGen subset of the same size (H3) · results (results.md:
+scores ± SE, k = 0 success, CMI, curves, figures, stage wall times, Pearson r of CMI vs
+steerability with a scatter plot). Base and SRBC are evaluated with --eval-repeats rollouts per
+cell, the side checkpoints (SteerGen, CAST-style, random subset) with --side-repeats. A stage
+whose output is complete is skipped (the tools resume themselves otherwise); config.json holds the
+resolved presets (a rerun with other values is refused), stages.json every stage's wall time
+(both atomic; an interrupted stage's time counts). stdout: the results table.
 """
 from __future__ import annotations
 
@@ -49,6 +52,7 @@ import srbc  # noqa: E402
 import steer_scores  # noqa: E402
 import steergen  # noqa: E402
 import train_bc  # noqa: E402
+import waypoints  # noqa: E402
 from cli import UserError  # noqa: E402
 
 FORMAT_VERSION = 1
@@ -57,17 +61,22 @@ QUICK = dict(tasks="all", per_task=10, hidden=256, layers=3, batch=256, base_ste
              srbc_steps=1500, eval_quick=1, eval_sources="3,4,6", eval_targets="all", eval_steps="0:100:5",
              eval_repeats=1, step_limit=300, states_per_task=2, cmi_steps="0:50:10", cmi_samples=32,
              cmi_low_fraction=0.5, sg_stride=10, sg_demo_pairs=1, sg_random=0, srbc_band="0.2:0.9", srbc_attempts=50,
-             srbc_batch=10, srbc_max_rollouts=300, srbc_total=2000, srbc_policy="serve", snippet_frames=5)
+             srbc_batch=10, srbc_max_rollouts=300, srbc_total=2000, srbc_policy="serve", snippet_frames=5,
+             side_repeats=1, extra_demos="")
 PRESETS = {
     "smoke": dict(QUICK, tasks="open_middle_drawer,turn_on_stove", per_task=4, hidden=64, layers=2, batch=64,
                   base_steps=1500, ft_steps=300, srbc_steps=300, eval_quick=0, eval_sources="0,9", eval_targets="0,9",
                   eval_steps="0:20:10", eval_repeats=2, step_limit=150, cmi_steps="0:50:25", cmi_samples=8,
                   cmi_low_fraction=1.0, sg_stride=25, sg_demo_pairs=2, srbc_band="0:1", srbc_attempts=8,
-                  srbc_batch=4, srbc_max_rollouts=32, srbc_total=20, srbc_policy="expert"),
+                  srbc_batch=4, srbc_max_rollouts=32, srbc_total=20, srbc_policy="expert", side_repeats=1,
+                  extra_demos="turn_on_stove:2:500:1"),
     "quick": QUICK,
-    "full": dict(QUICK, per_task=50, base_steps=28000, ft_steps=8000, srbc_steps=4000, eval_quick=0,
-                 eval_sources="all", eval_repeats=10, states_per_task=5, cmi_steps="0:50:5", sg_stride=1,
-                 sg_random=1, srbc_max_rollouts=20000),
+    # the bundled base's demos and steps; base and SRBC on the full protocol (20,000 rollouts each), the
+    # side checkpoints (SteerGen, CAST-style, random subset) on the full grid with 2 repeats: <= 4 h here
+    "full": dict(QUICK, per_task=50, base_steps=48000, ft_steps=8000, srbc_steps=4000, eval_quick=0,
+                 eval_sources="all", eval_repeats=10, side_repeats=2, states_per_task=5, cmi_steps="0:50:5",
+                 sg_stride=1, sg_random=1, srbc_max_rollouts=8000,
+                 extra_demos="push_plate_to_front_of_stove:250:500:0,open_top_drawer_put_bowl_inside:50:500:2"),
 }
 # smoke only: a few-hundred-step policy never succeeds after a switch, so SRBC collects with the scripted expert
 EXPERT = f"{sys.executable} {ROOT / 'tools' / 'expert.py'} --lcm-url {{lcm_url}}"
@@ -79,10 +88,10 @@ ROWS = {"base": "base", "steergen": "+SteerGen", "srbc": "+SteerGen+SRBC", "cast
 class Args:
     preset: str = "quick"          # smoke | quick | full: the constants below left at -1 / "" take its values
     out: str = ""                  # output directory ("" = runs/resteer_<preset>)
-    write_docs: bool = False       # also write docs/results.md, figures copied to docs/results/resteer_<preset>/
+    write_docs: bool = False       # also write docs/results/resteer_<preset>.md, figures in docs/results/resteer_<preset>/
     lcm_url: str = ""              # use the sim daemon on this bus ("" = start a private one, udpm ttl=0)
     sim_id: str = "resteer"        # id of that sim daemon
-    envs: int = 8                  # envs of the private sim daemon
+    envs: int = 16                 # envs of the private sim daemon
     threads: int = 2               # physics threads of the private sim daemon
     tasks: str = ""                # demo tasks: comma list of names (waypoints.TASKS) or all
     per_task: int = -1             # demonstrations per task
@@ -113,6 +122,24 @@ class Args:
     srbc_total: int = -1           # SRBC: episodes in the SRBC set
     srbc_policy: str = ""          # SRBC collection: serve (the SteerGen policy's own rollouts) or expert (smoke only)
     snippet_frames: int = -1       # CAST-style: frames kept of each bridge (its first action snippet)
+    side_repeats: int = -1         # rollouts per cell of the SteerGen, CAST-style and random-subset evaluations (eval_quick 0)
+    extra_demos: str = ""          # more demos of some tasks: comma list of task:count:seed_base:expert_seed, or none
+
+
+def extra_demo_sets(spec: str) -> list[tuple[str, int, int, int]]:
+    """'task:count:seed_base:expert_seed,...' -> tuples. Layout seeds are seed_base + 1000 t + i
+    (collect_demos), so a seed_base >= per_task keeps them apart from the main set's."""
+    sets = []
+    for item in filter(None, "" if spec == "none" else spec.split(",")):
+        parts = item.split(":")
+        try:
+            task, n, seed_base, expert_seed = parts[0], *map(int, parts[1:])
+        except ValueError:
+            raise UserError(f"--extra-demos {item!r}: task:count:seed_base:expert_seed") from None
+        if task not in waypoints.TASKS or n < 1:
+            raise UserError(f"--extra-demos {item!r}: unknown task or count < 1")
+        sets.append((task, n, seed_base, expert_seed))
+    return sets
 
 
 def write_json(path: Path, obj, sort_keys: bool = True) -> None:
@@ -224,7 +251,8 @@ class Loop:
             try:
                 evaluate.main(evaluate.Args(out=str(d), quick=bool(c["eval_quick"]), sources=c["eval_sources"],
                                             targets=c["eval_targets"], steps=c["eval_steps"],
-                                            repeats=c["eval_repeats"], step_limit=c["step_limit"], lcm_url=url,
+                                            repeats=c["eval_repeats"] if label in ("base", "srbc") else
+                                            c["side_repeats"], step_limit=c["step_limit"], lcm_url=url,
                                             sims=self.args.sim_id, discover_s=1.0))
             finally:
                 srbc.stop_policy(pol)
@@ -300,6 +328,9 @@ def report(loop: Loop, labels: list[str], link) -> str:
         lines.append(f"| {x['name']} | {f(s['steerability_score'])} ± {f(s['steerability_score_se'])} | "
                      f"{f(s['score_incl_same_task'])} ± {f(s['score_incl_same_task_se'])} | {f(x['k0'])} | "
                      f"{f(x['cmi'])} | {s['num_rollouts']} |")
+    if not cfg["eval_quick"] and cfg["side_repeats"] != cfg["eval_repeats"]:
+        lines += ["", f"Rollouts per cell: {cfg['eval_repeats']} for base and +SteerGen+SRBC, "
+                  f"{cfg['side_repeats']} for the other checkpoints (same grid, same layout seeds)."]
     lines += ["", f"H2: Pearson r of CMI vs steerability over these {len(rows)} checkpoints: **{f(r)}** "
               f"([scatter]({link(loop.out / 'cmi_vs_steerability.png')}))", "",
               f"## Per source task and switch step ([curves]({link(loop.out / 'curves.png')}))", "",
@@ -317,6 +348,7 @@ def report(loop: Loop, labels: list[str], link) -> str:
 
 def main(args: Args) -> int:
     cfg = resolve(args)
+    extra_demo_sets(cfg["extra_demos"])     # a bad spec fails before anything runs
     out = Path(args.out or f"runs/resteer_{args.preset}")
     out.mkdir(parents=True, exist_ok=True)
     if (out / "config.json").exists() and json.loads((out / "config.json").read_text()) != cfg:
@@ -328,7 +360,12 @@ def main(args: Args) -> int:
         def demos_stage():
             collect_demos.main(collect_demos.Args(out=str(out / "demos"), per_task=c["per_task"], tasks=c["tasks"],
                                                   lcm_url=loop.bus(), sim_id=args.sim_id))
-            log_to_dataset.main(log_to_dataset.Args(inputs=[str(out / "demos")], out=str(demos), only_success=True))
+            sets = [str(out / "demos")]
+            for i, (task, n, seed_base, expert_seed) in enumerate(extra_demo_sets(c["extra_demos"])):
+                sets.append(str(out / f"demos_extra{i}"))
+                collect_demos.main(collect_demos.Args(out=sets[-1], per_task=n, tasks=task, seed_base=seed_base,
+                                                      expert_seed=expert_seed, lcm_url=loop.bus(), sim_id=args.sim_id))
+            log_to_dataset.main(log_to_dataset.Args(inputs=sets, out=str(demos), only_success=True))
         loop.stage("demos", demos, demos_stage)
         ckpt = {"base": loop.train("base", str(demos), c["base_steps"])}
         loop.evaluate("base", ckpt["base"])
@@ -390,15 +427,16 @@ def main(args: Args) -> int:
     labels = list(ckpt)
     md = report(loop, labels, lambda p: os.path.relpath(p, out))
     lcmlog.write_atomic(str(out / "results.md"), md.encode())
-    if args.write_docs:
-        figs, docs = ROOT / "docs" / "results" / f"resteer_{args.preset}", ROOT / "docs"
+    if args.write_docs:     # docs/results/resteer_<preset>.md + its figures (docs/results.md links it)
+        docs = ROOT / "docs" / "results"
+        figs = docs / f"resteer_{args.preset}"
         figs.mkdir(parents=True, exist_ok=True)
 
         def link(p: Path) -> str:
             q = figs / ("_".join(p.relative_to(out).parts))
             shutil.copyfile(p, q)
             return os.path.relpath(q, docs)
-        lcmlog.write_atomic(str(docs / "results.md"), report(loop, labels, link).encode())
+        lcmlog.write_atomic(str(docs / f"resteer_{args.preset}.md"), report(loop, labels, link).encode())
     print(md)
     print(f"resteer: {out / 'results.md'}", file=sys.stderr)
     return 0
