@@ -427,7 +427,7 @@ def main(args: Args) -> int:
     labels = list(ckpt)
     md = report(loop, labels, lambda p: os.path.relpath(p, out))
     lcmlog.write_atomic(str(out / "results.md"), md.encode())
-    if args.write_docs:     # docs/results/resteer_<preset>.md + its figures (docs/results.md links it)
+    if args.write_docs:     # docs/results/resteer_<preset>.md + its figures, beside the curated docs/results.md
         docs = ROOT / "docs" / "results"
         figs = docs / f"resteer_{args.preset}"
         figs.mkdir(parents=True, exist_ok=True)
