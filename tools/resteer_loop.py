@@ -82,6 +82,7 @@ PRESETS = {
 EXPERT = f"{sys.executable} {ROOT / 'tools' / 'expert.py'} --lcm-url {{lcm_url}}"
 ROWS = {"base": "base", "steergen": "+SteerGen", "srbc": "+SteerGen+SRBC", "cast": "CAST-style",
         "steergen_random": "+SteerGen (random subset)"}
+FULL_REPEAT_LABELS = ("base", "srbc")   # evaluated with --eval-repeats; the side checkpoints with --side-repeats
 
 
 @dataclass
@@ -251,7 +252,7 @@ class Loop:
             try:
                 evaluate.main(evaluate.Args(out=str(d), quick=bool(c["eval_quick"]), sources=c["eval_sources"],
                                             targets=c["eval_targets"], steps=c["eval_steps"],
-                                            repeats=c["eval_repeats"] if label in ("base", "srbc") else
+                                            repeats=c["eval_repeats"] if label in FULL_REPEAT_LABELS else
                                             c["side_repeats"], step_limit=c["step_limit"], lcm_url=url,
                                             sims=self.args.sim_id, discover_s=1.0))
             finally:
@@ -329,7 +330,8 @@ def report(loop: Loop, labels: list[str], link) -> str:
                      f"{f(s['score_incl_same_task'])} ± {f(s['score_incl_same_task_se'])} | {f(x['k0'])} | "
                      f"{f(x['cmi'])} | {s['num_rollouts']} |")
     if not cfg["eval_quick"] and cfg["side_repeats"] != cfg["eval_repeats"]:
-        lines += ["", f"Rollouts per cell: {cfg['eval_repeats']} for base and +SteerGen+SRBC, "
+        full = " and ".join(ROWS[x] for x in FULL_REPEAT_LABELS)
+        lines += ["", f"Rollouts per cell: {cfg['eval_repeats']} for {full}, "
                   f"{cfg['side_repeats']} for the other checkpoints (same grid, same layout seeds)."]
     lines += ["", f"H2: Pearson r of CMI vs steerability over these {len(rows)} checkpoints: **{f(r)}** "
               f"([scatter]({link(loop.out / 'cmi_vs_steerability.png')}))", "",
