@@ -27,7 +27,7 @@ endif
 NETNS := unshare --net sh -c 'ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec "$$@"' sh
 
 .PHONY: all deps test demo demo-scripted bench resteer resteer-full clean
-all: $(SIM) $(BUILD)/zero-client $(BUILD)/.pyready
+all: $(SIM) $(BUILD)/zero-client $(BUILD)/decode-check $(BUILD)/.pyready
 
 deps: $(BUILD)/.apt $(VENV)/.ready
 
@@ -47,10 +47,12 @@ $(VENV)/.ready: requirements.txt $(BUILD)/.apt
 	$(PY) -m pip install -q --disable-pip-version-check --no-deps openpi-client==0.1.2
 	@touch $@
 
-# generated LCM code (C++ headers + python package `resteer`), and a .pth so tools import it
-$(BUILD)/.lcmgen: $(VENV)/.ready $(wildcard lcmtypes/*.lcm)
+# generated LCM code (C++ headers + python package `resteer`), and a .pth so tools import it;
+# the C++ decoders get length checks before every allocation (lcmtypes/harden_cpp.py)
+$(BUILD)/.lcmgen: $(VENV)/.ready $(wildcard lcmtypes/*.lcm) lcmtypes/harden_cpp.py lcmtypes/lcm_safe.hpp
 	rm -rf $(LCMGEN) && mkdir -p $(LCMGEN)/cpp $(LCMGEN)/python
 	$(VENV)/bin/lcm-gen -x --cpp-hpath $(LCMGEN)/cpp lcmtypes/*.lcm
+	$(PY) lcmtypes/harden_cpp.py $(LCMGEN)/cpp/resteer
 	$(VENV)/bin/lcm-gen -p --ppath $(LCMGEN)/python lcmtypes/*.lcm
 	@touch $@
 
@@ -76,6 +78,10 @@ $(SIM): $(wildcard sim/*.cc) $(wildcard sim/*.h) $(BUILD)/.lcmgen $(BUILD)/.apt 
 $(BUILD)/zero-client: bench/zero_client.cc $(BUILD)/.lcmgen $(BUILD)/.apt
 	$(CXX) -std=c++17 $(CXXFLAGS) -I$(LCMGEN)/cpp -I$(LCM_PREFIX)/include bench/zero_client.cc -o $@ \
 	  -L$(LCM_PREFIX)/lib -Wl,-rpath,$(abspath $(LCM_PREFIX)/lib) -llcm
+
+# tests/test_decoders.py's driver: every generated C++ decoder on any bytes
+$(BUILD)/decode-check: tests/decode_check.cc $(BUILD)/.lcmgen $(BUILD)/.apt
+	$(CXX) -std=c++17 $(CXXFLAGS) -I$(LCMGEN)/cpp -I$(LCM_PREFIX)/include tests/decode_check.cc -o $@
 
 test: all
 	$(NETNS) $(PY) -m pytest -q tests

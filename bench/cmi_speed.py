@@ -41,6 +41,13 @@ class Args:
     states: int = 20       # timed states per estimator (after 2 warm-up states)
     samples: int = 32      # chunks per instruction
 
+    def check(self) -> None:
+        if self.checkpoint:
+            cli.checkpoint("--checkpoint", self.checkpoint)
+        cli.in_range("--threads", self.threads, 1, 256)
+        cli.positive("--states", self.states)
+        cli.in_range("--samples", self.samples, 2, 4096)
+
 
 def _obs(i: int):
     rng = np.random.default_rng(i)
@@ -57,11 +64,12 @@ def _obs(i: int):
 
 
 def _checkpoint(args: Args, tmp: str) -> tuple[str, str]:
-    for c in [args.checkpoint] if args.checkpoint else ["ckpt/base", "ckpt/base/policy"]:
+    if args.checkpoint:   # a run directory means its policy/
+        c = cli.checkpoint("--checkpoint", args.checkpoint)
+        return c, f"checkpoint {c}"
+    for c in ["ckpt/base", "ckpt/base/policy"]:
         if os.path.exists(os.path.join(ROOT, c, "config.json")) or os.path.exists(os.path.join(c, "config.json")):
             return (c if os.path.isabs(c) or os.path.exists(c) else str(ROOT / c)), f"checkpoint {c}"
-    if args.checkpoint:
-        raise cli.UserError(f"no checkpoint at {args.checkpoint}")
     from policy import model as pm
     pol = pm.FlowPolicy(pm.ModelConfig(), pm.build_vocab(TASKS), TASKS, np.zeros(pm.ModelConfig().obs_dim), np.ones(pm.ModelConfig().obs_dim))
     pol.save(os.path.join(tmp, "random"))

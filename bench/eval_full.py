@@ -80,7 +80,8 @@ def main(args: Args) -> dict:
     try:
         time.sleep(4)
         t0 = time.time()
-        evaluate.main(evaluate.Args(out=args.out, lcm_url=args.url, repeats=args.repeats, discover_s=1.5))
+        evaluate.main(evaluate.Args(out=args.out, lcm_url=args.url, repeats=args.repeats, discover_s=1.5,
+                                    give_up_s=300))
         wall = time.time() - t0
     finally:
         pol.kill()

@@ -78,7 +78,7 @@ def record(args: Args, out: Path) -> Path:
     try:
         time.sleep(3)
         evaluate.main(evaluate.Args(out=str(out / "eval"), lcm_url=args.url, cells=str(out / "cells.json"),
-                                    record=str(out / "rollouts"), discover_s=1.5))
+                                    record=str(out / "rollouts"), discover_s=1.5, give_up_s=300))
     finally:
         pol.kill()
         sim.kill()

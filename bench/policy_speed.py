@@ -37,6 +37,13 @@ class Args:
     repeats: int = 50        # timed calls per case
     warmup: int = 5          # untimed calls per case
 
+    def check(self) -> None:
+        if self.checkpoint:
+            cli.checkpoint("--checkpoint", self.checkpoint)
+        cli.in_range("--threads", self.threads, 1, 256)
+        cli.positive("--repeats", self.repeats)
+        cli.nonneg("--warmup", self.warmup)
+
 
 def timed(fn, repeats: int, warmup: int) -> tuple[float, float]:
     for _ in range(warmup):
@@ -54,10 +61,7 @@ def main(a: Args) -> int:
         raise cli.UserError("--threads and --repeats must be >= 1")
     torch.set_num_threads(a.threads)
     if a.checkpoint:
-        try:
-            pol = pm.load(a.checkpoint)
-        except pm.CheckpointError as e:
-            raise cli.UserError(str(e)) from None
+        pol = cli.load_policy(a.checkpoint)   # a run directory means its policy/
     else:
         torch.manual_seed(0)
         cfg = pm.ModelConfig()

@@ -26,7 +26,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tools"))
-from simbus import OBS, Bus, SimClient, peek_observation  # noqa: E402
+from simbus import OBS, Bus, SimClient, decode, peek_observation  # noqa: E402
 
 from resteer import observation_t, sim_command_t  # noqa: E402
 
@@ -95,7 +95,7 @@ class Driver:
         self.on = False
         self.count = 0
         self.waiting: dict[int, bytes] = {}   # env -> observation it waits on while paused
-        self.bus.lc.subscribe(OBS, self.on_obs).set_queue_capacity(10000)
+        self.bus.subscribe_raw(OBS, self.on_obs)
         for e in range(envs):
             self.reset(e)
 
@@ -118,7 +118,7 @@ class Driver:
         if over:
             self.reset(env)
         elif queued == 0:
-            self.sim.send_chunk(observation_t.decode(data), self.zeros, 5)
+            self.sim.send_chunk(decode(observation_t, data), self.zeros, 5)
 
     def measure(self, window_s: float) -> float:
         """Control steps/s over window_s (after 1 s to reach steady state), then pause."""

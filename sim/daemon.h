@@ -251,6 +251,13 @@ class Daemon {
   bool shutdown_ = false;
   std::atomic<int64_t> steps_total_{0};
   int64_t rejected_ = 0, stale_ = 0, next_republish_ = 0;
+  // a flood of bad messages must not flood stderr or the bus: unattributable rejections (no env, no
+  // request id) publish at most kRejectEventsPerS events per second; stderr gets the first
+  // kRejectLinesFirst lines, then one per kRejectLinesEvery (all are counted in sim_info)
+  static constexpr size_t kMaxPending = 32;  // scheduled instructions per env: more are refused
+  static constexpr int kRejectEventsPerS = 10, kRejectLinesFirst = 100, kRejectLinesEvery = 1000;
+  int64_t reject_window_us_ = 0;
+  int reject_events_in_window_ = 0;
   std::thread::id main_tid_;
   std::vector<std::mutex> env_mu_;  // one per env: a worker stepping it, or a handler changing it
   std::mutex ready_m_;              // guards ready_, render_, stop_workers_

@@ -226,7 +226,18 @@ void Daemon::error_event(const Env& e, const std::string& msg) {
 
 void Daemon::reject(const std::string& channel, int env_id, int64_t request_id, const std::string& why) {
   rejected_++;
-  std::fprintf(stderr, "resteer-sim: rejected %s: %s\n", channel.c_str(), why.c_str());
+  if (rejected_ <= kRejectLinesFirst || rejected_ % kRejectLinesEvery == 0)
+    std::fprintf(stderr, "resteer-sim: rejected %s: %s%s\n", channel.c_str(), why.c_str(),
+                 rejected_ == kRejectLinesFirst ? " (further rejections: one line per 1000)"
+                 : rejected_ > kRejectLinesFirst ? (" (" + std::to_string(rejected_) + " so far)").c_str() : "");
+  if (env_id < 0 && request_id < 0) {
+    const int64_t t = now_us();
+    if (t - reject_window_us_ >= 1000000) {
+      reject_window_us_ = t;
+      reject_events_in_window_ = 0;
+    }
+    if (++reject_events_in_window_ > kRejectEventsPerS) return;
+  }
   Env none;
   none.id = env_id;
   none.step = -1;
@@ -477,6 +488,11 @@ void Daemon::on_instruction(const lcm::ReceiveBuffer* rb, const std::string& ch)
       continue;
     }
     int at = in.apply_at_step;
+    if (e.pending.size() >= kMaxPending && !(e.status == sim_info_t::ENV_RUNNING && (at == -1 || at == e.step))) {
+      reject(ch, e.id, -1, "env " + std::to_string(e.id) + " already has " + std::to_string(kMaxPending) +
+                               " pending instructions");
+      continue;
+    }
     if (e.status == sim_info_t::ENV_WARMUP) {
       e.pending.push_back({in.text, task, at < 0 ? 0 : at});
     } else if (at == -1 || at == e.step) {  // now: switch, drop the queue, re-publish this step

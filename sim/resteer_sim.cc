@@ -54,8 +54,11 @@ static void mj_warning_print(const char* msg) { std::fprintf(stderr, "resteer-si
 
 bool Daemon::init() {
   std::string path = o_.scene_dir + "/" + o_.scene + ".xml";
+  if (access(path.c_str(), R_OK) != 0) return fail("--scene-dir " + o_.scene_dir + ": no readable " + path);
   char err[1000] = "";
   m_ = mj_loadXML(path.c_str(), nullptr, err, sizeof err);
+  for (char* p = err; *p; p++)
+    if (*p == '\n') *p = ' ';  // one error line
   if (!m_) return fail("cannot load scene '" + o_.scene + "' from " + path + ": " + err);
   if (o_.scene == "libero_goal") {
     scene_ = scene::libero_goal(m_);
@@ -374,27 +377,53 @@ int main(int argc, char** argv) {
     }
     return v;
   };
-  for (int c; (c = getopt_long(argc, argv, "h", longopts, nullptr)) != -1;) {
+  auto whole = [&](const char* name, const char* s, double lo, double hi) {  // an integer option
+    double v = num(name, s, lo, hi);
+    if (v != double(long(v))) {
+      std::fprintf(stderr, "error: --%s must be an integer in [%g, %g], got '%s'\n", name, lo, hi, s);
+      std::exit(2);
+    }
+    return long(v);
+  };
+  opterr = 0;  // getopt's own messages are two lines; ours below are one
+  for (int c; (c = getopt_long(argc, argv, ":h", longopts, nullptr)) != -1;) {
     switch (c) {
       case 'u': o.lcm_url = optarg; break;
-      case 's': o.scene = optarg; break;
+      case 's':
+        o.scene = optarg;
+        if (o.scene != "libero_goal" && o.scene != "droid_kitchen") {  // the scenes Daemon::init knows
+          std::fprintf(stderr, "error: --scene %s: unknown scene (known: libero_goal, droid_kitchen)\n", optarg);
+          return 2;
+        }
+        break;
       case 'D': o.scene_dir = optarg; break;
-      case 'n': o.envs = int(num("envs", optarg, 1, 4096)); break;
-      case 't': o.threads = int(num("threads", optarg, 1, 256)); break;
+      case 'n': o.envs = int(whole("envs", optarg, 1, 4096)); break;
+      case 't': o.threads = int(whole("threads", optarg, 1, 256)); break;
       case 'i': o.sim_id = optarg; break;
       case 'r': o.realtime_hz = num("realtime-hz", optarg, 0, 1000); break;
       case 'c': o.cameras = optarg; break;
       case 'C': o.camera_hz = num("camera-hz", optarg, 0, kMaxControlHz); break;
-      case 'S': o.camera_size = int(num("camera-size", optarg, 16, 2048)); break;
-      case 'q': o.jpeg_quality = int(num("jpeg-quality", optarg, 0, 100)); break;
+      case 'S': o.camera_size = int(whole("camera-size", optarg, 16, 2048)); break;
+      case 'q': o.jpeg_quality = int(whole("jpeg-quality", optarg, 0, 100)); break;
       case 'I': o.info_hz = num("info-hz", optarg, 0.01, 100); break;
       case 'v': o.verbose = true; break;
       case 'R': o.republish_s = num("republish-s", optarg, 0.05, 3600); break;
-      case 'B': o.bench_raw_steps = long(num("bench-raw-steps", optarg, 1, 1e9)); break;
-      case 'P': o.bench_replay = optarg; break;
-      case 'N': o.bench_repeats = int(num("bench-repeats", optarg, 1, 1000)); break;
+      case 'B': o.bench_raw_steps = whole("bench-raw-steps", optarg, 1, 1e9); break;
+      case 'P':
+        o.bench_replay = optarg;
+        if (access(optarg, R_OK) != 0) {
+          std::fprintf(stderr, "error: --bench-replay %s: no such readable file\n", optarg);
+          return 2;
+        }
+        break;
+      case 'N': o.bench_repeats = int(whole("bench-repeats", optarg, 1, 1000)); break;
       case 'h': usage(argv[0]); return 0;
-      default: usage(argv[0]); return 2;
+      case ':':
+        std::fprintf(stderr, "error: option '%s' needs a value (see --help)\n", argv[optind - 1]);
+        return 2;
+      default:
+        std::fprintf(stderr, "error: unknown option '%s' (see --help)\n", argv[optind - 1]);
+        return 2;
     }
   }
   if (optind < argc) {

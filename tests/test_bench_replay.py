@@ -71,7 +71,7 @@ def test_logs_without_pairs_are_one_error_line(episode_log, tmp_path):
     for p in (junk, one, tmp_path / "missing.lcmlog"):
         r, _ = replay(p)
         lines = r.stderr.strip().splitlines()
-        assert r.returncode == 1 and lines[-1].startswith("error: --bench-replay"), r.stderr
+        assert r.returncode != 0 and lines[-1].startswith("error: --bench-replay"), r.stderr
     r, _ = replay(one)
     assert "skipped 1 undecodable" in r.stderr
 

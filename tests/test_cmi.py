@@ -226,6 +226,7 @@ def test_via_bus_sampling_matches_in_process(setup):
     srv = subprocess.Popen([sys.executable, str(ROOT / "tools" / "serve_policy.py"), "--checkpoint", ckpt,
                             "--lcm-url", url, "--run-s", "120"], env=env, stderr=subprocess.PIPE, text=True)
     try:
+        assert srv.stderr.readline().startswith(f"loaded checkpoint {ckpt}")   # which directory it loaded
         line = srv.stderr.readline()            # "policy: serving ..." once it is subscribed
         assert "serving" in line, line + srv.stderr.read()
         a = _args(d / "bus", "", log=log, via_bus=True, lcm_url=url, request_timeout_s=30.0)

@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import cli  # noqa: E402
 import cmi_estimators as ce  # noqa: E402
 import lcmlog  # noqa: E402
 from cli import UserError  # noqa: E402
@@ -62,6 +63,31 @@ class Args:
     threads: int = 1              # torch threads for in-process sampling
     plots: bool = True            # write heatmaps (per episode, and a grid per source task)
 
+    def check(self) -> None:
+        if bool(self.log) == self.listen:
+            raise UserError("give exactly one state source: --log FILE or --listen")
+        if bool(self.checkpoint) == self.via_bus:
+            raise UserError("give exactly one sampler: --checkpoint DIR or --via-bus")
+        if self.log:
+            cli.in_file("--log", self.log)
+        if self.checkpoint:
+            cli.checkpoint("--checkpoint", self.checkpoint)
+        if self.instructions_from:
+            cli.checkpoint("--instructions-from", self.instructions_from)
+        cli.slice_steps("--steps", self.steps)
+        cli.choice("--feature", self.feature, ce.FEATURES)
+        cli.choice("--estimator", self.estimator, ce.ESTIMATORS)
+        cli.in_range("--samples", self.samples, 2, 4096)   # the policy's sample-request limit
+        cli.nonneg("--seed", self.seed)
+        if not 0 < self.low_fraction <= 1:
+            raise UserError(f"--low-fraction must be in (0, 1], got {self.low_fraction}")
+        cli.nonneg("--max-states", self.max_states)
+        cli.positive("--idle-s", self.idle_s)
+        cli.nonneg("--info-wait-s", self.info_wait_s)
+        cli.positive("--request-timeout-s", self.request_timeout_s)
+        cli.in_range("--threads", self.threads, 1, 256)
+        cli.out_dir("--out", self.out)
+
 
 def state_seed(seed: int, o) -> int:
     base = o.layout_seed if o.layout_seed >= 0 else o.episode_id
@@ -70,7 +96,8 @@ def state_seed(seed: int, o) -> int:
 
 def instructions_of(ckpt: str) -> list[str]:
     try:
-        return list(json.loads(Path(ckpt, "config.json").read_text())["instructions"])
+        return list(json.loads(Path(cli.checkpoint("--instructions-from", ckpt), "config.json").read_text())
+                    ["instructions"])
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise UserError(f"cannot read instructions from {ckpt}/config.json: {e}") from None
 
@@ -275,11 +302,7 @@ def main(args: Args) -> int:
         raise UserError(f"--feature one of {ce.FEATURES}, --estimator one of {ce.ESTIMATORS}")
     if args.samples < 2:
         raise UserError("--samples must be >= 2")
-    try:
-        a, b, c = (int(x) for x in args.steps.split(":"))
-        steps = set(range(a, b, c))
-    except ValueError:
-        raise UserError(f"--steps {args.steps!r}: expected start:stop:stride") from None
+    steps = set(cli.slice_steps("--steps", args.steps))
     bus = Bus(args.lcm_url) if (args.listen or args.via_bus) else None
     fb_src = args.instructions_from or args.checkpoint
     fallback = instructions_of(fb_src) if args.instructions_from else None

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+import cli
 import cmi
 import lcmlog
 from cli import UserError
@@ -40,6 +41,20 @@ class Args:
     threads: int = 2               # torch threads for sampling
     out: str = "results/h2"        # output directory
     lcm_url: str = ""              # unused (no bus needed); accepted like every tool's
+
+    def check(self) -> None:
+        runs = parse_runs(self.runs)
+        if len({r[0] for r in runs}) != len(runs):
+            raise UserError(f"--runs: labels must differ, got {', '.join(r[0] for r in runs)}")
+        for label, ckpt, ev in runs:
+            cli.checkpoint(f"--runs {label}", str(ckpt))
+            cli.in_file(f"--runs {label}", str(ev / "summary.json"))
+        cli.in_path("--states", self.states)
+        cli.positive("--episodes-per-task", self.episodes_per_task)
+        cli.slice_steps("--steps", self.steps)
+        cli.in_range("--samples", self.samples, 2, 4096)
+        cli.in_range("--threads", self.threads, 1, 256)
+        cli.out_dir("--out", self.out)
 
 
 def parse_runs(s: str) -> list[tuple[str, Path, Path]]:

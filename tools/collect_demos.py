@@ -22,10 +22,11 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import cli
 import lcmlog
 from cli import UserError
 from expert import SCRIPTS, Expert
-from simbus import ACTION, EVENT, OBS, SIM_CMD, SIM_INFO, Bus, SimClient, now_us
+from simbus import ACTION, EVENT, OBS, SIM_CMD, SIM_INFO, Bus, SimClient, decode, now_us
 
 from resteer import event_t, observation_t, sim_command_t
 
@@ -49,6 +50,25 @@ class Args:
     lcm_url: str = ""            # use the daemon on this bus ("" = start a private one)
     sim_id: str = "collect"      # id of the daemon to use
     timeout_s: float = 30.0      # give up if the sim says nothing for this long
+
+    def check(self) -> None:
+        if self.scene not in SCRIPTS:
+            raise UserError(f"--scene {self.scene}: unknown scene (known: {', '.join(SCRIPTS)})")
+        known = SCRIPTS[self.scene][0].TASKS
+        for n in ([] if self.tasks == "all" else self.tasks.split(",")):
+            if n not in known:
+                raise UserError(f"--tasks: unknown task '{n}' (known: {', '.join(known)})")
+        cli.in_range("--per-task", self.per_task, 1, 1000)   # layout seeds of task t: seed_base + 1000 t + k
+        cli.nonneg("--seed-base", self.seed_base)
+        cli.nonneg("--expert-seed", self.expert_seed)
+        cli.positive("--step-limit", self.step_limit)
+        cli.nonneg("--warmup-steps", self.warmup_steps)
+        cli.in_range("--envs", self.envs, 1, 4096)
+        cli.in_range("--threads", self.threads, 1, 256)
+        cli.positive("--timeout-s", self.timeout_s)
+        if not self.sim_id:
+            raise UserError("--sim-id must not be empty")
+        cli.out_dir("--out", self.out)
 
 
 def load_manifest(path: Path, config: dict) -> dict:
@@ -118,7 +138,7 @@ def run_jobs(args: Args, url: str, todo: list, manifest: dict, out: Path, total:
         bus.lc.publish(SIM_CMD, data)
 
     def on_obs(ch, data):
-        o = observation_t.decode(data)
+        o = decode(observation_t, data)
         last_heard[0] = time.time()
         job = running.get(o.env_id)
         if o.sim_id != args.sim_id or job is None or o.episode_id != job["seed"]:
@@ -132,7 +152,7 @@ def run_jobs(args: Args, url: str, todo: list, manifest: dict, out: Path, total:
 
     def on_event(ch, data):
         nonlocal n_done
-        e = event_t.decode(data)
+        e = decode(event_t, data)
         job = running.get(e.env_id)
         if e.sim_id != args.sim_id or job is None or e.episode_id != job["seed"]:
             return
@@ -141,17 +161,20 @@ def run_jobs(args: Args, url: str, todo: list, manifest: dict, out: Path, total:
             print(f"\nwarning: {job['task']} seed {job['seed']}: {e.message}", file=sys.stderr)
         if e.type != event_t.EPISODE_END:
             return
-        if e.success:
-            lcmlog.write(str(out / job["task"] / f"{job['seed']:06d}.lcmlog.zst"), job["events"])
         manifest["episodes"][str(job["seed"])] = {"task": job["task"], "success": bool(e.success),
                                                    "steps": e.step, "success_step": e.success_step}
-        lcmlog.write_atomic(str(out / "manifest.json"), json.dumps(manifest, indent=1).encode())
+        try:   # a full disk is fatal on purpose (UserError passes the bus's guard)
+            if e.success:
+                lcmlog.write(str(out / job["task"] / f"{job['seed']:06d}.lcmlog.zst"), job["events"])
+            lcmlog.write_atomic(str(out / "manifest.json"), json.dumps(manifest, indent=1).encode())
+        except OSError as err:
+            raise UserError(f"cannot write under {out}: {err}") from None
         del running[e.env_id]
         free.append(e.env_id)
         n_done += 1
 
-    bus.lc.subscribe(OBS, lambda ch, d: safe(on_obs, ch, d)).set_queue_capacity(10000)
-    bus.lc.subscribe(EVENT, lambda ch, d: safe(on_event, ch, d)).set_queue_capacity(10000)
+    bus.subscribe_raw(OBS, on_obs)        # undecodable messages, failing handlers: counted (simbus.Bus)
+    bus.subscribe_raw(EVENT, on_event)
     done_before = total - len(todo)
     shown = [-1]
     while todo or running:
@@ -166,13 +189,6 @@ def run_jobs(args: Args, url: str, todo: list, manifest: dict, out: Path, total:
             rate = n_done / max(time.time() - t0, 1e-9)
             print(f"\rcollect: {done_before + n_done}/{total} episodes, {rate:.1f}/s", end="", file=sys.stderr)
     print(file=sys.stderr)
-
-
-def safe(fn, ch, data):
-    try:
-        fn(ch, data)
-    except (ValueError, IndexError, KeyError) as e:  # undecodable message: say so, go on
-        print(f"\nwarning: {ch}: cannot decode message ({e})", file=sys.stderr)
 
 
 def report(manifest: dict, names: list, jobs: list) -> None:

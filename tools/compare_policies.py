@@ -24,6 +24,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tools"))
+import cli  # noqa: E402
 import evaluate  # noqa: E402
 import lcmlog  # noqa: E402
 import steer_scores  # noqa: E402
@@ -46,6 +47,23 @@ class Args:
     sources: str = "all"           # source tasks to evaluate (comma list of indices, or all)
     targets: str = "all"           # target tasks to evaluate (comma list of indices, or all)
 
+    def check(self) -> None:
+        ckpts, labels = self.checkpoints.split(","), self.labels.split(",")
+        if len(ckpts) != len(labels) or not all(ckpts + labels):
+            raise UserError(f"--checkpoints ({len(ckpts)}) and --labels ({len(labels)}) must pair up")
+        if len(set(labels)) != len(labels):
+            raise UserError(f"--labels {self.labels}: labels must differ")
+        for c in ckpts:
+            cli.checkpoint("--checkpoints", c)
+        cli.out_dir("--out", self.out)
+        if self.noise_scale != -1:
+            cli.nonneg("--noise-scale", self.noise_scale)
+        cli.in_range("--envs", self.envs, 1, 4096)
+        cli.in_range("--threads", self.threads, 1, 256)
+        cli.nonneg("--seed", self.seed)
+        cli.task_list("--sources", self.sources)
+        cli.task_list("--targets", self.targets)
+
 
 def wait_policy(proc: subprocess.Popen, log: Path, timeout_s: float = 60.0) -> None:
     """Until the policy process says it is serving (or dies)."""
@@ -66,8 +84,7 @@ def main(args: Args) -> int:
     if len(ckpts) != len(labels) or not ckpts:
         raise UserError(f"--checkpoints ({len(ckpts)}) and --labels ({len(labels)}) must pair up")
     for c in ckpts:
-        if not (Path(c) / "config.json").exists():
-            raise UserError(f"no policy checkpoint at {c} (config.json missing)")
+        cli.checkpoint("--checkpoints", c)   # serve_policy.py resolves a run directory to its policy/ too
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     url, sim = args.lcm_url, None
@@ -93,7 +110,7 @@ def main(args: Args) -> int:
                 with contextlib.redirect_stdout(sys.stderr):   # stdout: only the comparison
                     evaluate.main(evaluate.Args(out=str(d), quick=args.quick, lcm_url=url, seed=args.seed,
                                                 sims="demo" if sim else "", sources=args.sources,
-                                                targets=args.targets))
+                                                targets=args.targets, give_up_s=300))   # our own sim and policy: a dead one is an error
             finally:
                 pol.terminate()
                 pol.wait()

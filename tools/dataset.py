@@ -168,6 +168,12 @@ class Args:
     path: str = ""          # dataset file to summarise (or filter)
     from_switch: str = ""   # write a copy with only each episode's frames from its last instruction change on
 
+    def check(self) -> None:
+        import cli
+        cli.in_file("path", self.path)
+        if self.from_switch:
+            cli.out_file("--from-switch", self.from_switch)
+
 
 def summary(arrays: dict[str, np.ndarray], meta: dict) -> list[str]:
     lines = [f"format\t{meta.get('format')} v{meta.get('format_version')}"]
@@ -207,9 +213,9 @@ def main(args: Args) -> int:
 
 
 if __name__ == "__main__":
-    import argparse
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    import cli
+    p = cli.ArgParser(description=__doc__.split("\n")[0])   # one-line errors
     p.add_argument("path", help="dataset file (" + SUFFIX + ")")
     p.add_argument("--from-switch", default="", metavar="OUT",
                    help="write OUT: only each episode's frames from its last instruction change on")
-    sys.exit(main(Args(**vars(p.parse_args()))))
+    sys.exit(main(cli.check_args(Args(**vars(p.parse_args())))))

@@ -21,6 +21,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tools"))
+import cli  # noqa: E402
 import png  # noqa: E402
 from cli import UserError  # noqa: E402
 import waypoints  # noqa: E402
@@ -39,6 +40,17 @@ class Args:
     lcm_url: str = ""             # bus of a running daemon; "" = start our own on a private port
     sim_id: str = "demo"          # id of the daemon to drive
     max_steps: int = 300          # step limit of the episode
+
+    def check(self) -> None:
+        if self.task not in waypoints.TASKS:
+            raise UserError(f"--task: unknown task '{self.task}' (known: {', '.join(waypoints.TASKS)})")
+        cli.nonneg("--seed", self.seed)
+        cli.positive("--frame-every", self.frame_every)
+        cli.in_range("--camera-size", self.camera_size, 16, 2048)   # the sim's --camera-size range
+        cli.positive("--max-steps", self.max_steps)
+        if not self.sim_id:
+            raise UserError("--sim-id must not be empty")
+        cli.out_dir("--out", self.out)
 
 
 def main(args: Args) -> int:

@@ -10,7 +10,16 @@ task j's and the sim drops its action queue; success = j's predicate holds at a 
 > k (k = 0 is a plain task-j rollout). Every sim env on the bus is kept busy; each
 finished rollout is appended to <out>/rollouts.jsonl at once, so re-running the same
 command resumes. A sim that stops sending heartbeats has its rollouts redone
-elsewhere; a stalled rollout (e.g. the policy was restarted) is closed and redone.
+elsewhere; a rollout stalled while the policy answers others is closed and redone.
+Never silent: no sim, a sim starting no episode, or no policy answering a sim's
+observations for 10 s is said once on stderr (how to start what is missing), and the
+evaluation waits on (--give-up-s S: exit 1 after S s of that); such waiting burns no
+--max-attempts. Hostile or bad input changes no result: a REJECTED_INPUT counts against
+a rollout only if it answers the rollout's own reset (request id) or switch, others are
+"foreign rejections"; a heartbeat contradicting its sim's earlier ones (tasks, env count)
+is warned about once and ignored; an EPISODE_END with impossible values is ignored;
+observations and chunks of unknown sims, envs or episodes are not ours. The last stderr
+line counts all of these and the bus's undecodable messages / handler errors.
 Writes <out>/summary.json, heatmaps and a per-switch-step curve.
 --cells FILE runs exactly the rollouts listed there ([[source, target, k, repeat], ...])
 instead of the grid. --record DIR writes each finished rollout's messages (sim info, its
@@ -28,6 +37,7 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import cli
 import lcmlog
 import steer_scores
 from cli import UserError
@@ -36,6 +46,10 @@ from simbus import ACTION, EVENT, INSTRUCTION, OBS, SIM_CMD, SIM_INFO, Bus, now_
 from resteer import action_chunk_t, event_t, instruction_t, sim_command_t, sim_info_t
 
 FORMAT_VERSION = 1
+WAIT_S = 10.0       # nothing answered this long: say what is missing (once per quiet spell)
+MAX_ENVS = 4096     # a heartbeat announcing more envs is not believed
+MAX_HEARD = 1000    # sim ids remembered from heartbeats (a flood of forged ids stays bounded)
+RUNTIME = ("give_up_s",)  # flags that change no result and are not part of config.json / summary.json
 
 
 @dataclass
@@ -55,23 +69,50 @@ class Args:
     sim_timeout_s: float = 5.0   # a sim silent this long is dead: its rollouts are redone
     stall_timeout_s: float = 60.0  # a rollout without progress this long is closed and redone
     discover_s: float = 3.0      # wait this long for sims before starting
+    give_up_s: float = 0.0       # exit with an error after this long with nothing answering (no sim, or no policy; 0 = wait forever)
     max_attempts: int = 5        # give up on a rollout after this many failed attempts
     cells: str = ""              # JSON file [[source, target, k, repeat], ...]: run these rollouts instead of the grid
     record: str = ""             # directory: each finished rollout's messages as <key>.lcmlog.zst
     record_success_only: bool = False  # with --record: record only successful rollouts
 
+    def check(self) -> None:
+        """Parse-time checks (task indices again against the sims' count in grid())."""
+        cli.out_dir("--out", self.out)
+        cli.in_range("--single-task", self.single_task, 0, 100)   # the layout seed needs repeat < 100
+        cli.in_range("--repeats", self.repeats, 1, 100)
+        cli.positive("--step-limit", self.step_limit)
+        cli.nonneg("--warmup-steps", self.warmup_steps)
+        cli.nonneg("--seed", self.seed)
+        ks = QUICK_STEPS if self.quick else cli.slice_steps("--steps", self.steps, below=1000)
+        if not (self.single_task or self.cells) and ks[-1] >= self.step_limit:
+            raise UserError(f"switch step {ks[-1]} is not below --step-limit {self.step_limit}")
+        cli.task_list("--sources", self.sources)
+        cli.task_list("--targets", self.targets)
+        if self.sims and not all(self.sims.split(",")):
+            raise UserError(f"--sims {self.sims!r}: want a comma list of sim ids")
+        for name in ("sim_timeout_s", "stall_timeout_s", "max_attempts"):
+            cli.positive("--" + name.replace("_", "-"), getattr(self, name))
+        cli.nonneg("--discover-s", self.discover_s)
+        cli.nonneg("--give-up-s", self.give_up_s)
+        if self.cells:
+            cli.in_file("--cells", self.cells)
+        if self.record:
+            cli.out_dir("--record", self.record)
+
+
+QUICK_STEPS = [0, 20, 40, 60, 80]   # --quick: switch steps, 1 repeat
+
 
 def grid(args: Args, n_tasks: int) -> list[tuple]:
-    pick = lambda s: list(range(n_tasks)) if s == "all" else [int(x) for x in s.split(",")]  # noqa: E731
+    pick = lambda s, name: cli.task_list(name, s, n_tasks, "the sims have")  # noqa: E731
     if args.single_task:
-        return [(j, j, 0, r) for j in pick(args.targets) for r in range(args.single_task)], [0]
+        return [(j, j, 0, r) for j in pick(args.targets, "--targets") for r in range(args.single_task)], [0]
     if args.quick:
-        ks, reps = [0, 20, 40, 60, 80], 1
+        ks, reps = QUICK_STEPS, 1
     else:
-        a, b, c = (int(x) for x in args.steps.split(":"))
-        ks, reps = list(range(a, b, c)), args.repeats
-    return [(i, j, k, r) for i in pick(args.sources) for j in pick(args.targets) for k in ks
-            for r in range(reps)], ks
+        ks, reps = cli.slice_steps("--steps", args.steps), args.repeats
+    srcs, tgts = pick(args.sources, "--sources"), pick(args.targets, "--targets")
+    return [(i, j, k, r) for i in srcs for j in tgts for k in ks for r in range(reps)], ks
 
 
 def read_cells(path: str, n_tasks: int) -> tuple[list[tuple], list[int], str]:
@@ -129,6 +170,8 @@ class Evaluator:
         self.args, self.bus, self.todo, self.total = args, bus, todo, total
         self.records_f = open(out / "rollouts.jsonl", "ab")
         self.sims: dict = {}        # sim_id -> {"info": sim_info_t, "seen": t}
+        self.heard: set = set()     # every sim id heard on the bus (used or not; at most MAX_HEARD)
+        self.candidates: dict = {}  # sim id -> {announcement: heartbeats} until one repeats (bounded)
         self.running: dict = {}     # (sim, env) -> rollout dict
         self.attempts: dict = {}
         self.tasks: list[str] = []    # instructions, by task index
@@ -137,26 +180,89 @@ class Evaluator:
         self.redone = 0
         self.out = out
         self.seq = 0                # arrival counter of recorded messages (a stable sort key)
+        self.tries: dict = {}       # key -> rollouts started (counted attempts or not): the episode id
+        self.foreign = 0            # REJECTED_INPUT events answering other senders' messages (ignored)
+        self.ignored_infos = 0      # heartbeats contradicting their sim's earlier ones (ignored)
+        self.ignored_events = 0     # EPISODE_END events with impossible values (ignored)
+        self.warned: set = set()    # (what, sim) warned about once
+        self.answered_t = time.time()   # when a policy last answered one of our rollouts (any sim)
+        self.t_run = time.time()    # start of the current run_rollouts (or connect)
+        self.no_sim_t = None        # since when no usable sim is on the bus
+        self.said: dict = {}        # waiting line -> the quiet spell it was said for
 
     def on_info(self, ch, s) -> None:
+        if len(self.heard) < MAX_HEARD:
+            self.heard.add(s.sim_id)
         if self.args.sims and s.sim_id not in self.args.sims.split(","):
+            return
+        if s.sim_id not in self.sims and not self.repeated(s):
+            return
+        why = self.contradicts(s)
+        if why:
+            self.ignored_infos += 1
+            if (why, s.sim_id) not in self.warned:   # once: a forged heartbeat repeats
+                self.warned.add((why, s.sim_id))
+                print(f"\nwarning: sim {s.sim_id} {why}", file=sys.stderr)
             return
         if not self.tasks:
             self.tasks, self.names = list(s.task_instructions), list(s.task_names)
-        elif list(s.task_instructions) != self.tasks:
-            print(f"warning: sim {s.sim_id} has other tasks; not used", file=sys.stderr)
-            return
         now = time.time()
-        sim = self.sims.setdefault(s.sim_id, {"seen": now, "progress": {}})
+        sim = self.sims.setdefault(s.sim_id, {"seen": now, "progress": {}, "answered_t": now})
         sim["info"], sim["seen"] = s, now
         for env in range(s.n_envs):  # progress of our rollouts (heartbeat env_step)
             ro = self.running.get((s.sim_id, env))
             if not ro:
                 continue
-            if s.env_episode_id[env] == ro["episode"] and s.env_step[env] != ro["last_step"]:
-                ro["last_step"], ro["progress_t"] = s.env_step[env], now
-            elif s.env_episode_id[env] != ro["episode"] and now - ro["start_t"] > 2 * self.args.sim_timeout_s:
-                self.retry(ro, f"{s.sim_id}/{env} is not running it (sim restarted?)")
+            if s.env_episode_id[env] == ro["episode"]:
+                ro["started"] = True
+                if s.env_step[env] != ro["last_step"]:
+                    ro["last_step"], ro["progress_t"] = s.env_step[env], now
+                    if s.env_step[env] > 0:   # steps past 0 were driven by a policy's chunks
+                        self.answered(ro, now)
+            elif now - ro["start_t"] > 2 * self.args.sim_timeout_s:
+                self.retry(ro, f"{s.sim_id}/{env} is not running it (sim restarted?)", counted=ro.get("started", False))
+
+    def repeated(self, s) -> bool:
+        """A new sim is adopted on the second identical announcement (scene, tasks, envs, action
+        space): a real sim repeats its heartbeat every second, a forged one that names a sim before
+        the sim's own first heartbeat arrives would have to repeat itself exactly."""
+        sig = (s.scene, tuple(s.task_instructions), tuple(s.task_names), s.n_envs, s.action_space)
+        seen = self.candidates.setdefault(s.sim_id, {}) if len(self.candidates) < MAX_HEARD else {}
+        now = time.time()
+        for old in [k for k, t in seen.items() if now - t > 3.0]:  # a real sim repeats within ~1 s
+            del seen[old]
+        if sig not in seen:
+            if len(seen) >= 256:  # bounded under a flood of forged announcements
+                del seen[next(iter(seen))]
+            seen[sig] = now
+            return False
+        self.candidates.pop(s.sim_id, None)
+        return True
+
+    def contradicts(self, s) -> str:
+        """Why heartbeat s is not used ("" = it is): its sim announced other tasks or another env
+        count before (a forged heartbeat with a real sim's id, or two processes with one id), it runs
+        other tasks than the evaluation, or it announces an impossible env count."""
+        if not 0 <= s.n_envs <= MAX_ENVS:
+            return f"announces {s.n_envs} envs; its heartbeats are ignored"
+        known = self.sims.get(s.sim_id)
+        if known is not None:
+            k = known["info"]
+            if (list(s.task_instructions), list(s.task_names), s.n_envs) != \
+                    (list(k.task_instructions), list(k.task_names), k.n_envs):
+                return ("sent a heartbeat contradicting its earlier ones (other tasks or env count: forged, or "
+                        "another process with its id?); such heartbeats are ignored, the sim is kept")
+        elif self.tasks and list(s.task_instructions) != self.tasks:
+            return "has other tasks; not used"
+        return ""
+
+    def answered(self, ro, now: float) -> None:
+        """A policy moved rollout ro on (a step past 0, or its end)."""
+        ro["answered"] = True
+        self.answered_t = now
+        sim = self.sims.get(ro["where"][0])
+        if sim is not None:
+            sim["answered_t"] = now
 
     def keep(self, ro, order: int, channel: str, data: bytes) -> None:
         """Buffer one message of a recorded rollout; written sorted by (order, arrival)."""
@@ -165,17 +271,14 @@ class Evaluator:
             ro["log"].append((order, self.seq, now_us(), channel, data))
 
     def on_obs_raw(self, ch, data: bytes) -> None:
-        try:
-            sim_id, env, episode, step = peek_observation(data)[:4]
-        except ValueError:
-            return
-        ro = self.running.get((sim_id, env))
-        if ro is not None and ro["episode"] == episode:
+        sim_id, env, episode, step = peek_observation(data)[:4]   # BadMessage: counted by the bus
+        ro = self.running.get((sim_id, env))   # unknown sim / env / episode, impossible step: not ours
+        if ro is not None and ro["episode"] == episode and 0 <= step <= self.args.step_limit:
             self.keep(ro, step, ch, data)
 
     def on_action(self, ch, a) -> None:
         ro = self.running.get((a.sim_id, a.env_id))
-        if ro is not None and ro["episode"] == a.episode_id:
+        if ro is not None and ro["episode"] == a.episode_id and 0 <= a.obs_step <= self.args.step_limit:
             self.keep(ro, a.obs_step, ch, a.encode())
 
     def write_log(self, ro) -> None:
@@ -191,39 +294,103 @@ class Evaluator:
             return rec is not None
         return os.path.exists(os.path.join(self.args.record, record_name(key)))
 
+    def own_rejection(self, ro, e) -> bool:
+        """Whether REJECTED_INPUT event e answers rollout ro's own messages: its RESET (request id =
+        episode id) or its switch (the sim names the episode, or the step k already passed)."""
+        if e.request_id == ro["episode"]:
+            return True
+        k = ro["key"][2]
+        return k > 0 and e.request_id == -1 and (
+            e.message == f"{INSTRUCTION}: episode {ro['episode']} is not running"
+            or e.message.startswith(f"{INSTRUCTION}: apply_at_step {k} already passed"))
+
+    def impossible_end(self, e, after: int = 0) -> str:
+        """What is impossible about EPISODE_END e ("" = nothing): values no sim sends (first
+        successes are steps after the instruction's step `after`, at most the last step)."""
+        fs = list(e.first_success_step)
+        if e.n_tasks != len(self.tasks) or len(fs) != len(self.tasks):
+            return f"{e.n_tasks} tasks, not {len(self.tasks)}"
+        if not 0 <= e.step <= self.args.step_limit:
+            return f"step {e.step} outside [0, {self.args.step_limit}]"
+        if e.end_reason not in (event_t.END_STEP_LIMIT, event_t.END_SUCCESS, event_t.END_CLOSED, event_t.END_ERROR):
+            return f"end reason {e.end_reason}"
+        if any(not (x == -1 or after < x <= e.step) for x in fs):
+            return f"first success steps {fs} outside ({after}, {e.step}]"
+        t = self.tasks.index(e.instruction) if e.instruction in self.tasks else -1
+        if bool(e.success) != (t >= 0 and fs[t] >= 0) or e.success_step != (fs[t] if t >= 0 else -1):
+            return f"success {bool(e.success)} at step {e.success_step}, first successes {fs}"
+        return ""
+
     def on_event(self, ch, e) -> None:
         ro = self.running.get((e.sim_id, e.env_id))
+        if e.type == event_t.REJECTED_INPUT:
+            if ro is not None and self.own_rejection(ro, e):
+                return self.retry(ro, f"{e.sim_id}/{e.env_id}: {e.message}")
+            if e.sim_id in self.sims:   # another sender's bad message: not this evaluation's business
+                self.foreign += 1
+                if ("foreign", e.sim_id) not in self.warned:
+                    self.warned.add(("foreign", e.sim_id))
+                    print(f"\nwarning: sim {e.sim_id} rejected another sender's message ({e.message}); such "
+                          "rejections are ignored (counted as foreign rejections)", file=sys.stderr)
+            return
+        if e.type == event_t.ERROR and e.sim_id not in self.sims:   # a policy's error about one of our envs
+            for ro in self.running.values():
+                if ro["episode"] == e.episode_id and ro["where"][1] == e.env_id:
+                    ro["answered"] = True   # it did answer (with an error): a stall is then a failed attempt
+            return
         if ro is None or (e.episode_id != ro["episode"] and e.request_id != ro["episode"]):
             return
         if e.type == event_t.EPISODE_START:
+            if e.episode_id == ro["episode"]:
+                ro["started"] = True
             self.keep(ro, -1, ch, e.encode())
-        elif e.type == event_t.EPISODE_END and e.episode_id == ro["episode"]:
-            self.keep(ro, 1 << 40, ch, e.encode())
-        if e.type == event_t.REJECTED_INPUT or e.type == event_t.ERROR:
-            self.retry(ro, f"{e.sim_id}/{e.env_id}: {e.message}")
+        if e.type == event_t.ERROR:
+            if e.episode_id == ro["episode"]:   # the sim failed in this rollout's own episode
+                self.retry(ro, f"{e.sim_id}/{e.env_id}: {e.message}")
         elif e.type == event_t.EPISODE_END and e.episode_id == ro["episode"]:
             i, j, k, r = ro["key"]
-            if e.end_reason == event_t.END_CLOSED or e.instruction != self.tasks[j]:
-                return self.retry(ro, f"{e.sim_id}/{e.env_id}: episode ended without the switch")
+            switched = e.instruction == self.tasks[j]
+            ended = e.end_reason in (event_t.END_STEP_LIMIT, event_t.END_SUCCESS)
+            # a same-task cell (i == j) may end on success before k (the switch to the same task never came)
+            why = self.impossible_end(e, k if switched and ended and i != j else 0)
+            if why:   # forged or corrupt: ignored; the sim's own end of the episode is still to come
+                self.ignored_events += 1
+                if ("end", e.sim_id) not in self.warned:
+                    self.warned.add(("end", e.sim_id))
+                    print(f"\nwarning: ignoring an impossible EPISODE_END for {e.sim_id}/{e.env_id} ({why}); "
+                          "further ones are only counted", file=sys.stderr)
+                return
+            if not ended or not switched:
+                return self.retry(ro, f"{e.sim_id}/{e.env_id}: episode ended without the switch"
+                                  if e.end_reason != event_t.END_ERROR else f"{e.sim_id}/{e.env_id}: {e.message}")
+            self.keep(ro, 1 << 40, ch, e.encode())
+            self.answered(ro, time.time())
             rec = {"source": i, "target": j, "k": k, "repeat": r, "seed": ro["seed"], "success": bool(e.success),
                    "success_step": e.success_step, "steps": e.step, "end_reason": int(e.end_reason),
                    "first_success_step": list(e.first_success_step), "sim_id": e.sim_id, "env_id": e.env_id,
                    "attempt": ro["attempt"]}
-            if "log" in ro and (rec["success"] or not self.args.record_success_only):
-                self.write_log(ro)   # before the record: a record without its log is redone
-            self.records_f.write((json.dumps(rec) + "\n").encode())
-            self.records_f.flush()
-            os.fsync(self.records_f.fileno())
+            try:   # a full disk stops the run on purpose (UserError passes the bus's guard)
+                if "log" in ro and (rec["success"] or not self.args.record_success_only):
+                    self.write_log(ro)   # before the record: a record without its log is redone
+                self.records_f.write((json.dumps(rec) + "\n").encode())
+                self.records_f.flush()
+                os.fsync(self.records_f.fileno())
+            except OSError as err:
+                raise UserError(f"cannot write the record of rollout {ro['key']}: {err}") from None
             del self.running[(e.sim_id, e.env_id)]
             self.n_new += 1
 
-    def retry(self, ro, why: str) -> None:
+    def retry(self, ro, why: str, counted: bool = True) -> None:
+        """Put ro back in the queue; counted: a failed attempt (--max-attempts), not counted when the
+        rollout never got an answer (nothing started it, or no policy ever answered it)."""
         self.running.pop(ro["where"], None)
-        n = self.attempts.get(ro["key"], 0) + 1
-        self.attempts[ro["key"]] = n
-        if n >= self.args.max_attempts:
-            raise UserError(f"rollout {ro['key']} failed {n} times; last: {why}")
-        print(f"\nwarning: redoing rollout {ro['key']}: {why}", file=sys.stderr)
+        if counted:
+            n = self.attempts.get(ro["key"], 0) + 1
+            self.attempts[ro["key"]] = n
+            if n >= self.args.max_attempts:
+                raise UserError(f"rollout {ro['key']} failed {n} times; last: {why}")
+        print(f"\nwarning: redoing rollout {ro['key']}: {why}" + ("" if counted else " (not a failed attempt)"),
+              file=sys.stderr)
         self.todo.insert(0, ro["key"])
         self.redone += 1
 
@@ -231,7 +398,8 @@ class Evaluator:
         i, j, k, r = key
         seed = layout_seed(self.args.seed, i, j, k, r)
         attempt = self.attempts.get(key, 0)
-        episode = seed * 16 + attempt
+        episode = seed * 16 + self.tries.get(key, 0) % 16   # a new id per start: late events of the last one are not ours
+        self.tries[key] = self.tries.get(key, 0) + 1
         c = sim_command_t()
         c.utime, c.sim_id, c.env_id, c.request_id, c.command = now_us(), sim_id, env, episode, sim_command_t.RESET
         c.episode_id, c.layout_seed, c.scene = episode, seed, ""
@@ -257,14 +425,19 @@ class Evaluator:
                 print(f"\nwarning: sim {sim_id} silent for {now - sim['seen']:.0f} s; redoing its rollouts",
                       file=sys.stderr)
                 for ro in [ro for w, ro in self.running.items() if w[0] == sim_id]:
-                    self.retry(ro, f"sim {sim_id} is gone")
+                    self.retry(ro, f"sim {sim_id} is gone", counted=ro.get("started", False))
                 del self.sims[sim_id]
                 continue
             for env in range(sim["info"].n_envs):
                 ro = self.running.get((sim_id, env))
-                if ro and now - ro["progress_t"] > self.args.stall_timeout_s:
+                # stalled while a policy answers other rollouts: this one's own problem (a lost message, the
+                # policy failing on it); while nothing answers anyone it just waits (watch() says what is
+                # missing; the sim re-publishes waiting observations, so a policy started later picks it up)
+                if ro and now - ro["progress_t"] > self.args.stall_timeout_s and \
+                        self.answered_t > ro["progress_t"] and now - self.answered_t < WAIT_S:
                     self.close(sim_id, env)
-                    self.retry(ro, f"{sim_id}/{env}: no progress for {self.args.stall_timeout_s:.0f} s")
+                    self.retry(ro, f"{sim_id}/{env}: no progress for {self.args.stall_timeout_s:.0f} s",
+                               counted=ro.get("answered", False))
                 elif ro is None and self.todo:
                     self.start(sim_id, env, self.todo.pop(0))
 
@@ -272,6 +445,43 @@ class Evaluator:
         c = sim_command_t()
         c.utime, c.sim_id, c.env_id, c.request_id, c.command = now_us(), sim_id, env, -1, sim_command_t.CLOSE
         self.bus.publish(SIM_CMD, c)
+
+    def how(self, what: str) -> str:
+        url = f" --lcm-url '{self.args.lcm_url}'" if self.args.lcm_url else ""
+        if what == "policy":
+            return f"start one: .venv/bin/python tools/serve_policy.py --checkpoint ckpt/base/policy{url}"
+        return f"start one: build/resteer-sim --envs 8 --threads 2{url}"
+
+    def waiting(self, what: str, how: str, since: float, now: float) -> None:
+        """One stderr line once `what` has lasted WAIT_S (once per quiet spell); one error
+        (UserError) once it has lasted --give-up-s with nothing answering on any sim either."""
+        quiet = now - max(since, self.answered_t)
+        if self.args.give_up_s > 0 and quiet > self.args.give_up_s:
+            raise UserError(f"{what} for {quiet:.0f} s (--give-up-s {self.args.give_up_s:g}); {how}")
+        if now - since >= WAIT_S and self.said.get(what) != since:
+            self.said[what] = since
+            print(f"\nwaiting: {what} for {now - since:.0f} s — {how}", file=sys.stderr, flush=True)
+
+    def watch(self) -> None:
+        """Never wait silently: no sim on the bus, a sim that starts no episode, or no policy
+        answering a sim's observations, for WAIT_S, is said on stderr (and ends the run after
+        --give-up-s)."""
+        now = time.time()
+        if not any(sim["info"].n_envs for sim in self.sims.values()):
+            self.no_sim_t = self.no_sim_t or now
+            return self.waiting("no sim on the bus", self.how("sim"), max(self.no_sim_t, self.t_run), now)
+        self.no_sim_t = None
+        for sim_id, sim in self.sims.items():
+            ros = [ro for w, ro in self.running.items() if w[0] == sim_id]
+            if not ros:
+                continue
+            since = max(sim["answered_t"], self.t_run)
+            if any(ro.get("started") for ro in ros):
+                self.waiting(f"no policy answers observations of sim {sim_id}", self.how("policy"), since, now)
+            else:
+                self.waiting(f"sim {sim_id} starts none of the episodes it was sent",
+                             "is it stuck, or busy with another client? restart it (build/resteer-sim --help)",
+                             since, now)
 
 
 def connect(args: Args, out: Path) -> Evaluator:
@@ -284,13 +494,20 @@ def connect(args: Args, out: Path) -> Evaluator:
     bus.subscribe(SIM_INFO, sim_info_t, ev.on_info)
     bus.subscribe(EVENT, event_t, ev.on_event)
     if args.record:
-        bus.lc.subscribe(OBS, ev.on_obs_raw).set_queue_capacity(10000)
+        bus.subscribe_raw(OBS, ev.on_obs_raw)
         bus.subscribe(ACTION, action_chunk_t, ev.on_action)
     t_end = time.time() + args.discover_s
-    while time.time() < t_end or not ev.sims:
+    # past --discover-s: wait on while the bus is silent, or briefly for a heard sim's second heartbeat
+    while time.time() < t_end or not ev.heard or (not ev.sims and ev.candidates and time.time() < t_end + 3):
         bus.handle(0.1)
-        if time.time() > t_end + 30 and not ev.sims:
-            raise UserError("no sim daemon on the bus (start build/resteer-sim)")
+        if not ev.heard:   # say so after WAIT_S, wait on (or give up after --give-up-s)
+            ev.waiting("no sim on the bus", ev.how("sim"), t_end - args.discover_s, time.time())
+    missing = [s for s in args.sims.split(",") if s and s not in ev.heard]
+    if missing:   # a sim id that never appeared: a typo, or it is not on this bus
+        raise UserError(f"--sims {','.join(missing)}: no such sim on the bus after {args.discover_s:g} s "
+                        f"(seen: {', '.join(sorted(ev.heard))})")
+    if not ev.sims:
+        raise UserError(f"no usable sim among {', '.join(sorted(ev.heard))} (see the warnings)")
     return ev
 
 
@@ -301,16 +518,21 @@ def run_rollouts(ev: Evaluator, keys: list) -> list[dict]:
     ev.total = len(keys)
     n_done, n0 = len(keys) - len(ev.todo), ev.n_new
     print(f"evaluate: {len(keys)} rollouts ({n_done} done), sims: {', '.join(ev.sims)}", file=sys.stderr)
-    t0, shown = time.time(), -1
+    t0, shown, redone0 = time.time(), -1, ev.redone
+    ev.t_run = t0
     while ev.todo or ev.running:
         ev.bus.handle(0.05)
         ev.tick()
+        ev.watch()
         if ev.n_new != shown:
             shown = ev.n_new
             rate = (ev.n_new - n0) / max(time.time() - t0, 1e-9)
             print(f"\revaluate: {n_done + ev.n_new - n0}/{len(keys)} rollouts, {rate:.2f}/s, "
                   f"{sum(s['info'].n_envs for s in ev.sims.values())} envs", end="", file=sys.stderr)
     print(file=sys.stderr)
+    print(f"evaluate: {ev.n_new - n0} new rollouts, {ev.redone - redone0} redone; ignored: {ev.foreign} foreign "
+          f"rejections, {ev.ignored_infos} contradicting heartbeats, {ev.ignored_events} impossible events; "
+          f"{ev.bus.error_counts()}", file=sys.stderr)
     records = read_records(ev.out / "rollouts.jsonl")
     return [records[key] for key in keys]
 
@@ -323,7 +545,8 @@ def main(args: Args) -> int:
         keys, ks, cells_sha = read_cells(args.cells, len(ev.tasks))
     else:
         keys, ks = grid(args, len(ev.tasks))
-    config = {**asdict(args), "switch_steps": ks, "format_version": FORMAT_VERSION}
+    config = {**{k: v for k, v in asdict(args).items() if k not in RUNTIME}, "switch_steps": ks,
+              "format_version": FORMAT_VERSION}
     if cells_sha:
         config["cells_sha256"] = cells_sha
     cfg_path = out / "config.json"
@@ -341,7 +564,9 @@ def main(args: Args) -> int:
     summary["task_instructions"] = ev.tasks
     lcmlog.write_atomic(str(out / "summary.json"), json.dumps(summary, indent=1).encode())
     stats = {"wall_s": time.time() - t0, "new_rollouts": ev.n_new, "redone_rollouts": ev.redone,
-             "sims": {k: v["info"].n_envs for k, v in ev.sims.items()}}
+             "sims": {k: v["info"].n_envs for k, v in ev.sims.items()}, "foreign_rejections": ev.foreign,
+             "ignored_heartbeats": ev.ignored_infos, "ignored_events": ev.ignored_events,
+             "decode_errors": ev.bus.decode_errors, "handler_errors": ev.bus.handler_errors}
     lcmlog.write_atomic(str(out / "run_stats.json"), json.dumps(stats, indent=1).encode())
     steer_scores.plots(summary, str(out))
     print(steer_scores.markdown(summary))

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+import cli
 import waypoints
 import waypoints_droid
 from simbus import ACTION, OBS, Bus, answers, now_us, obs_dict
@@ -48,6 +49,11 @@ class Args:
     seed: int = 0              # expert seed (mixed with each episode's layout seed)
     run_s: float = 0.0         # exit after this many seconds (0 = run until killed)
     answer: str = "all"        # all | initial (only under the reset's instruction) | switched (only after a switch): share envs with a policy process
+
+    def check(self) -> None:
+        cli.nonneg("--run-s", self.run_s)
+        cli.nonneg("--seed", self.seed)
+        answers(self.answer, None)
 
 
 class Expert:

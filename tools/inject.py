@@ -30,6 +30,10 @@ episode if none runs; else every env running one now), bound to that episode:
 line for the followed env (--env, default 0, of the first sim: step, instruction, since when) is
 redrawn from its observations; switches and episode starts/ends print above it as the history.
 `list`, `history`, `quit` (or ^D). Plain line input: works over ssh and under tmux.
+
+--auth-key FILE (tools/auth.py, docs/deploy.md "Threat model and authentication"): instructions are
+signed (RESTEER_SIGNED_INSTRUCTION), and only signed heartbeats, observations and events are
+believed; plain, replayed or badly signed ones are refused and counted (stderr).
 """
 from __future__ import annotations
 
@@ -45,8 +49,10 @@ import tty
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cli
 from cli import UserError
 from simbus import EVENT, INSTRUCTION, OBS, SIM_INFO, Bus, now_us
+from auth import AuthBus, open_bus, signed_channel
 
 from resteer import event_t, instruction_t, observation_t, sim_info_t
 
@@ -66,6 +72,19 @@ class Args:
     listen_s: float = 1.1      # every sim: collect heartbeats this long after the first (they come at 1 Hz)
     confirm_s: float = 0.5     # now / --at-step: wait this long for the sims' applied / rejected events
     timeout_s: float = 0.0     # --schedule: give up after this many seconds (0 = never)
+    auth_key: str = ""         # shared key file (chmod 600): sign instructions, believe only signed heartbeats, observations, events ("" = no authentication; docs/deploy.md)
+
+    def check(self) -> None:
+        if bool(self.instruction) + bool(self.schedule) + self.interactive != 1:
+            raise UserError("give exactly one of: an instruction, --schedule FILE, --interactive")
+        if self.at_step < -1 or self.env < -1:
+            raise UserError(f"--at-step and --env must be >= 0 (or -1), got {self.at_step} and {self.env}")
+        cli.positive("--wait-s", self.wait_s)
+        cli.nonneg("--listen-s", self.listen_s)
+        cli.nonneg("--confirm-s", self.confirm_s)
+        cli.nonneg("--timeout-s", self.timeout_s)
+        if self.schedule:
+            cli.in_file("--schedule", self.schedule)
 
 
 def discover(bus: Bus, args: Args) -> dict:
@@ -73,14 +92,21 @@ def discover(bus: Bus, args: Args) -> dict:
     sims: dict = {}
     sub = bus.subscribe(SIM_INFO, sim_info_t, lambda ch, m: (not args.sim_id or m.sim_id == args.sim_id)
                         and sims.setdefault(m.sim_id, m))
+    signed = []   # without a key: signed heartbeats we cannot use (a bridge with --auth-key), for the hint
+    hint = None if isinstance(bus, AuthBus) else bus.lc.subscribe(signed_channel(SIM_INFO), lambda ch, d: signed.append(ch))
     t0, first = time.time(), None
     while not (args.sim_id and sims) and not (first and time.time() - first >= args.listen_s):
         if first is None and sims:
             first = time.time()
         if not sims and time.time() - t0 > args.wait_s:
-            raise UserError(f"no sim{' ' + args.sim_id if args.sim_id else ''} on the bus within {args.wait_s} s")
+            why = ("; only signed heartbeats were heard: pass --auth-key with the bridge's key" if signed else
+                   f"; {bus.verifier.refused} heartbeats refused (no --auth-key there, or another key)"
+                   if isinstance(bus, AuthBus) and bus.verifier.refused else "")
+            raise UserError(f"no sim{' ' + args.sim_id if args.sim_id else ''} on the bus within {args.wait_s} s{why}")
         bus.handle(0.05)
     bus.lc.unsubscribe(sub)
+    if hint is not None:
+        bus.lc.unsubscribe(hint)
     for info in sims.values():
         if args.env >= info.n_envs:
             raise UserError(f"sim {info.sim_id} has envs 0-{info.n_envs - 1}, not {args.env}")
@@ -364,7 +390,7 @@ def main(args: Args) -> int:
         raise UserError("give exactly one of: an instruction, --schedule FILE, --interactive")
     if args.at_step < -1:
         raise UserError(f"--at-step must be >= 0 (or -1 for now), got {args.at_step}")
-    bus = Bus(args.lcm_url)
+    bus = open_bus(args.lcm_url, args.auth_key, "inject")
     sims = discover(bus, args)
     if args.schedule:
         return run_schedule(bus, sims, args)

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import cli  # noqa: E402
 import dataset  # noqa: E402
 from cli import UserError  # noqa: E402
 import lcmlog  # noqa: E402
@@ -42,6 +43,14 @@ class Args:
     source: str = "demo"         # where the episodes come from: demo, steergen or srbc
     only_success: bool = False   # keep only episodes that succeeded at their final instruction
     progress: bool = False       # \r event counter on stderr
+
+    def check(self) -> None:
+        if not self.inputs:
+            raise UserError("give one or more log files or directories")
+        for p in self.inputs:
+            cli.in_path("input", p)
+        cli.out_file("--out", self.out)
+        cli.choice("--source", self.source, SOURCES)
 
 
 @dataclass
@@ -316,16 +325,16 @@ def main(args: Args) -> int:
 
 if __name__ == "__main__":
     import argparse
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = cli.ArgParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)   # one-line errors
     p.add_argument("inputs", nargs="+", help="log files or directories")
     p.add_argument("--out", required=True, help="dataset file to write (.rsd.zst)")
     p.add_argument("--source", choices=SOURCES, default="demo", help="origin of the episodes")
     p.add_argument("--only-success", action="store_true", help="keep only successful episodes")
     p.add_argument("--no-progress", action="store_true", help="no progress counter on stderr")
     a = p.parse_args()
+    args = cli.check_args(Args(a.inputs, a.out, a.source, a.only_success,
+                               progress=sys.stderr.isatty() and not a.no_progress))
     try:
-        sys.exit(main(Args(a.inputs, a.out, a.source, a.only_success,
-                           progress=sys.stderr.isatty() and not a.no_progress)))
+        sys.exit(main(args))
     except UserError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(1)
+        cli.fail(e, 1)

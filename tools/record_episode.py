@@ -19,10 +19,11 @@ import sys
 import time
 from dataclasses import dataclass
 
+import cli
 import lcmlog
 from cli import UserError
 from simbus import (ACTION, EVENT, IMAGE_PREFIX, INSTRUCTION, OBS, SIM_CMD, SIM_INFO, Bus, SimClient,
-                    SimError, now_us, peek_observation)
+                    SimError, decode, now_us, peek_observation)
 
 from resteer import action_chunk_t, event_t, image_t, instruction_t, sim_command_t
 
@@ -44,21 +45,40 @@ class Args:
     timeout_s: float = 20.0      # give up when the episode makes no progress for this long
     drain_s: float = 0.5         # keep listening this long after EPISODE_END (late camera frames)
 
+    def check(self) -> None:
+        if self.switch_to and self.switch_step < 1:
+            raise UserError("--switch-to needs --switch-step >= 1")
+        if not self.switch_to and self.switch_step != -1:
+            raise UserError("--switch-step needs --switch-to INSTRUCTION")
+        cli.positive("--step-limit", self.step_limit)
+        if self.switch_step >= self.step_limit:
+            raise UserError(f"--switch-step {self.switch_step} is not before --step-limit {self.step_limit}")
+        if not self.instruction:
+            raise UserError("--instruction must not be empty")
+        cli.nonneg("--seed", self.seed)
+        if self.episode_id < -1:
+            raise UserError(f"--episode-id must be >= 0 (or -1), got {self.episode_id}")
+        cli.nonneg("--env", self.env)
+        cli.nonneg("--warmup-steps", self.warmup_steps)
+        cli.positive("--timeout-s", self.timeout_s)
+        cli.nonneg("--drain-s", self.drain_s)
+        cli.out_file("--out", self.out)
+
 
 def _key(channel: str, data: bytes):
     """(sim_id, env_id, episode_id) a message is about, or None for channels we do not record."""
     if channel == OBS:
         return peek_observation(data)[:3]
     if channel.startswith(IMAGE_PREFIX):
-        m = image_t.decode(data)
+        m = decode(image_t, data)
     elif channel == EVENT:
-        m = event_t.decode(data)
+        m = decode(event_t, data)
     elif channel == ACTION:
-        m = action_chunk_t.decode(data)
+        m = decode(action_chunk_t, data)
     elif channel == INSTRUCTION:
-        m = instruction_t.decode(data)
+        m = decode(instruction_t, data)
     elif channel == SIM_CMD:
-        m = sim_command_t.decode(data)
+        m = decode(sim_command_t, data)
     else:
         return None
     return m.sim_id, m.env_id, m.episode_id
@@ -84,19 +104,14 @@ def main(args: Args) -> dict:
     episode = args.episode_id if args.episode_id >= 0 else args.seed
     want = (sim.sim_id, args.env, episode)
     events = [(now_us(), SIM_INFO, info.encode())]
-    state = {"started": False, "end": None, "step": -1, "progress_t": time.time(), "bad": 0}
+    state = {"started": False, "end": None, "step": -1, "progress_t": time.time()}
 
-    def on_raw(channel, data):
-        try:
-            key = _key(channel, data)
-        except (ValueError, IndexError, KeyError) as e:  # undecodable traffic: count it, go on
-            state["bad"] += 1
-            print(f"warning: {channel}: cannot decode {len(data)} bytes: {e}", file=sys.stderr)
-            return
+    def on_raw(channel, data):   # undecodable traffic (BadMessage) is counted and warned about by the bus
+        key = _key(channel, data)
         if key is None or key[0] != want[0] or key[1] not in (want[1], -1) or key[2] not in (want[2], -1):
             return
         if channel == EVENT:
-            e = event_t.decode(data)
+            e = decode(event_t, data)
             if e.env_id != args.env or e.episode_id != episode:
                 return
             if e.type == event_t.EPISODE_START:
@@ -112,10 +127,8 @@ def main(args: Args) -> dict:
             if step > state["step"]:
                 state["step"], state["progress_t"] = step, time.time()
 
-    subs = [bus.lc.subscribe(ch, on_raw) for ch in (OBS, EVENT, ACTION, INSTRUCTION, SIM_CMD,
-                                                    IMAGE_PREFIX + ".*")]
-    for s in subs:
-        s.set_queue_capacity(100000)
+    subs = [bus.subscribe_raw(ch, on_raw, queue_capacity=100000)
+            for ch in (OBS, EVENT, ACTION, INSTRUCTION, SIM_CMD, IMAGE_PREFIX + ".*")]
     try:
         sim.reset(args.env, seed=args.seed, instruction=args.instruction, step_limit=args.step_limit,
                   warmup_steps=args.warmup_steps, episode_id=episode,

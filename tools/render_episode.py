@@ -28,10 +28,11 @@ from dataclasses import dataclass
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
+import cli
 import lcmlog
 from cli import UserError
 from openpi_backend import decode_image
-from simbus import IMAGE_PREFIX, OBS, SIM_INFO
+from simbus import IMAGE_PREFIX, OBS, SIM_INFO, decode
 
 from resteer import image_t, observation_t, sim_info_t
 
@@ -60,6 +61,26 @@ class Args:
     scale: int = 1               # enlarge camera images by this integer factor
     lcm_url: str = ""            # unused (reads a log); accepted like every tool's
 
+    def check(self) -> None:
+        if not self.log:
+            raise UserError("--log LOG is required (an episode log, e.g. from tools/record_episode.py)")
+        cli.in_file("--log", self.log)
+        if self.side_by_side:
+            cli.in_file("--side-by-side", self.side_by_side)
+        if not self.out and not self.mp4:
+            raise UserError("nothing to write: give --out x.gif and/or --mp4 x.mp4")
+        for name, path in (("--out", self.out), ("--mp4", self.mp4)):
+            if path:
+                cli.out_file(name, path)
+        if self.episode_id < -1 or self.env < -1:
+            raise UserError(f"--episode-id and --env must be >= 0 (or -1), got {self.episode_id} and {self.env}")
+        n = 1 + bool(self.side_by_side)
+        if self.labels and len(self.labels.split(",")) != n:
+            raise UserError(f"--labels has {len(self.labels.split(','))} names for {n} episodes")
+        cli.positive("--speed", self.speed)
+        cli.nonneg("--switch-mark-s", self.switch_mark_s)
+        cli.in_range("--scale", self.scale, 1, 16)
+
 
 class Episode:
     """Frames, instructions and switches of one episode of a log."""
@@ -73,14 +94,14 @@ class Episode:
         try:
             for ev in lcmlog.read(path):
                 if ev.channel == SIM_INFO:
-                    self.control_hz = sim_info_t.decode(ev.data).control_hz or CONTROL_HZ
+                    self.control_hz = decode(sim_info_t, ev.data).control_hz or CONTROL_HZ
                 elif ev.channel == OBS:
-                    o = observation_t.decode(ev.data)
+                    o = decode(observation_t, ev.data)
                     if self._mine(o, args):
                         ok = 0 <= o.task_index < o.n_tasks and o.task_success[o.task_index]
                         obs[o.step] = (o.instruction, bool(ok))  # the last observation of a step wins
                 elif ev.channel.startswith(IMAGE_PREFIX):
-                    m = image_t.decode(ev.data)
+                    m = decode(image_t, ev.data)
                     if self.key and (m.sim_id, m.env_id, m.episode_id) == self.key:
                         frames.setdefault(m.step, {})[m.camera] = m
                         cams += [] if m.camera in cams else [m.camera]

@@ -41,6 +41,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tools"))
+import cli  # noqa: E402
 import cmi  # noqa: E402
 from cmi_vs_steerability import pearson  # noqa: E402
 import collect_demos  # noqa: E402
@@ -125,6 +126,36 @@ class Args:
     snippet_frames: int = -1       # CAST-style: frames kept of each bridge (its first action snippet)
     side_repeats: int = -1         # rollouts per cell of the SteerGen, CAST-style and random-subset evaluations (eval_quick 0)
     extra_demos: str = ""          # more demos of some tasks: comma list of task:count:seed_base:expert_seed, or none
+
+    def check(self) -> None:
+        """The preset with its overrides, every value checked (nothing runs yet)."""
+        c = resolve(self)
+        extra_demo_sets(c["extra_demos"])
+        for n in ([] if c["tasks"] == "all" else c["tasks"].split(",")):
+            if n not in waypoints.TASKS:
+                raise UserError(f"--tasks: unknown task '{n}' (known: {', '.join(waypoints.TASKS)})")
+        cli.in_range("--per-task", c["per_task"], 1, 1000)
+        for k in ("hidden", "layers", "batch", "base_steps", "ft_steps", "srbc_steps", "ft_lr", "step_limit",
+                  "states_per_task", "sg_stride", "sg_demo_pairs", "srbc_total", "snippet_frames"):
+            cli.positive("--" + k.replace("_", "-"), c[k])
+        for k in ("eval_repeats", "side_repeats", "srbc_attempts", "srbc_batch"):
+            cli.in_range("--" + k.replace("_", "-"), c[k], 1, 100)   # repeat indices < 100
+        cli.choice("--eval-quick", c["eval_quick"], (0, 1))
+        cli.choice("--sg-random", c["sg_random"], (0, 1))
+        cli.task_list("--eval-sources", c["eval_sources"])
+        cli.task_list("--eval-targets", c["eval_targets"])
+        cli.slice_steps("--eval-steps", c["eval_steps"], below=c["step_limit"])
+        cli.slice_steps("--cmi-steps", c["cmi_steps"])
+        cli.in_range("--cmi-samples", c["cmi_samples"], 2, 4096)
+        if not 0 < c["cmi_low_fraction"] <= 1:
+            raise UserError(f"--cmi-low-fraction must be in (0, 1], got {c['cmi_low_fraction']}")
+        srbc.parse_band(c["srbc_band"], "--srbc-band")
+        cli.nonneg("--srbc-max-rollouts", c["srbc_max_rollouts"])
+        cli.in_range("--envs", self.envs, 1, 4096)
+        cli.in_range("--threads", self.threads, 1, 256)
+        if not self.sim_id:
+            raise UserError("--sim-id must not be empty")
+        cli.out_dir("--out", self.out or f"runs/resteer_{self.preset}")
 
 
 def extra_demo_sets(spec: str) -> list[tuple[str, int, int, int]]:
@@ -254,7 +285,7 @@ class Loop:
                                             targets=c["eval_targets"], steps=c["eval_steps"],
                                             repeats=c["eval_repeats"] if label in FULL_REPEAT_LABELS else
                                             c["side_repeats"], step_limit=c["step_limit"], lcm_url=url,
-                                            sims=self.args.sim_id, discover_s=1.0))
+                                            sims=self.args.sim_id, discover_s=1.0, give_up_s=300))
             finally:
                 srbc.stop_policy(pol)
         self.stage(f"eval_{label}", d / "summary.json", run)

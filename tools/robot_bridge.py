@@ -18,6 +18,10 @@ are scaled down (direction kept, one stderr line per chunk); an action whose pre
 position (measured + FK(q + dq) - FK(q), Franka Panda kinematics) leaves the --workspace-m box, or
 that drives a joint further past its limit, is replaced by a hold (REJECTED_INPUT once per run of
 refusals); after --watchdog-s without an executed action one STALL event is published.
+--auth-key FILE (tools/auth.py, docs/deploy.md "Threat model and authentication"): everything the
+bridge publishes is signed (on RESTEER_SIGNED_<X>), and only signed, fresh, non-replayed
+ACTION / INSTRUCTION / SIM_CMD messages are accepted; plain, replayed or badly signed ones are
+refused and counted (stderr, sim_info_t.rejected_messages, the exit summary).
 --backend fake is a kinematic stand-in (q += dq exactly, no physics, synthetic grey frames).
 """
 from __future__ import annotations
@@ -31,12 +35,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+import cli
 from cli import UserError
 from openpi_backend import MAX_OPENING_M
 from panda import PANDA_Q_MAX_RAD, PANDA_Q_MIN_RAD, RESET_JOINTS_RAD, panda_fk, quat_wxyz
 from resteer import (action_chunk_t, event_t, image_t, instruction_t, observation_t, physics_state_t,
                      sim_command_t, sim_info_t)
 from simbus import ACTION, EVENT, IMAGE_PREFIX, INSTRUCTION, OBS, SIM_CMD, SIM_INFO, Bus, now_us
+from auth import open_bus
 
 CONTROL_HZ = 15                   # DROID's control rate
 JOINT_DELTA_PER_STEP_RAD = 0.2    # action 1.0 = 0.2 rad per step (DROID's max_joint_delta)
@@ -46,11 +52,13 @@ JOINT_MARGIN_RAD = 0.05           # refuse motion within this of a joint limit (
 DEFAULT_TASKS = ["close the oven", "put the tea bag in the drawer", "put the white bowl on the shelf",
                  "put the white bowl in the sink"]
 
+MAX_PENDING = 32   # scheduled instructions kept at once (as the sim daemon)
+
 
 @dataclass
 class Args:
     backend: str = "fake"          # droid (a real robot through DROID's RobotEnv) | fake (kinematic stand-in, no physics)
-    lcm_url: str = ""              # LCM provider ("" = LCM default); robot LAN: udpm://239.255.76.67:7667?ttl=1
+    lcm_url: str = ""              # LCM provider ("" = LCM default, udpm ttl=0: this host only); robot LAN: udpm://239.255.76.67:7667?ttl=1
     sim_id: str = "droid"          # our id on the bus (observations, events, sim info)
     scene: str = "droid_real"      # scene name stamped on observations and sim info
     tasks: str = ";".join(DEFAULT_TASKS)  # known instructions, ';'-separated ("*" = accept any instruction)
@@ -67,6 +75,10 @@ class Args:
     binarize_gripper: bool = True  # gripper target > 0.5 -> 1 (closed) else 0, as openpi's DROID example does
     run_s: float = 0.0             # exit after this many seconds (0 = until killed or SHUTDOWN)
     verbose: bool = False          # print stale (late) chunks on stderr
+    auth_key: str = ""             # shared key file (chmod 600): sign what we publish, accept only signed actions, instructions and commands ("" = no authentication; docs/deploy.md)
+
+    def check(self) -> None:
+        settings(self)
 
 
 def euler_xyz_matrix(rpy) -> np.ndarray:
@@ -237,6 +249,11 @@ class Bridge:
         self.say(f"rejected {ch}: {why}")
         self.event(event_t.REJECTED_INPUT, f"{ch}: {why}", request_id)
 
+    def n_auth_refused(self) -> int:
+        """Messages refused by --auth-key (unsigned, bad MAC, replayed, stale, malformed); 0 without a key."""
+        v = getattr(self.bus, "verifier", None)
+        return v.refused if v is not None else 0
+
     def publish_info(self) -> None:
         s = sim_info_t()
         s.utime, s.sim_id, s.version, s.scene = now_us(), self.args.sim_id, "robot_bridge 1", self.args.scene
@@ -248,7 +265,7 @@ class Bridge:
         s.camera_names, s.nq = list(self.robot.cameras), 0
         s.nv = s.nu = s.na = s.nmocap = 0
         s.n_envs, s.env_status, s.env_episode_id, s.env_step = 1, [self.status], [self.episode], [self.step]
-        s.control_steps_total, s.rejected_messages = self.n_steps, self.n_rejected + self.n_stale
+        s.control_steps_total, s.rejected_messages = self.n_steps, self.n_rejected + self.n_stale + self.n_auth_refused()
         self.bus.publish(SIM_INFO, s)
 
     def publish_obs(self, over: bool = False) -> None:
@@ -356,6 +373,8 @@ class Bridge:
                 why = f"episode {m.episode_id} is not running"
             elif 0 <= m.apply_at_step < self.step:
                 why = f"apply_at_step {m.apply_at_step} already passed (robot at step {self.step})"
+            elif len(self.pending) >= MAX_PENDING:
+                why = f"already {MAX_PENDING} instructions pending"
         if why:
             return self.reject(ch, why)
         if m.apply_at_step > self.step or self.moving:   # an action in flight: its step comes first
@@ -434,33 +453,49 @@ def parse_floats(text: str, n: tuple, what: str) -> np.ndarray:
     return v
 
 
-def main(args: Args) -> int:
+def settings(args: Args):
+    """(tasks, speed limits, workspace box, cameras) of the command line; UserError if bad."""
     tasks = [] if args.tasks.strip() == "*" else [t.strip() for t in args.tasks.split(";") if t.strip()]
     vmax = parse_floats(args.max_joint_vel_rad_s, (1, 7), "max-joint-vel-rad-s")
     box = parse_floats(args.workspace_m, (6,), "workspace-m")
-    if (vmax <= 0).any() or (box[:3] >= box[3:]).any() or args.watchdog_s <= 0:
+    if (vmax <= 0).any() or (box[:3] >= box[3:]).any() or not args.watchdog_s > 0:
         raise UserError("speed limits and --watchdog-s must be > 0, and the workspace min < max on each axis")
     if args.step_limit <= 0 or args.image_size < 0 or not 1 <= args.jpeg_quality <= 100:
         raise UserError("--step-limit must be > 0, --image-size >= 0 and --jpeg-quality in [1, 100]")
+    cli.in_range("--image-size", args.image_size, 0, 4096)
+    cli.positive("--republish-s", args.republish_s)
+    cli.nonneg("--run-s", args.run_s)
+    cli.in_range("--tool-offset-m", args.tool_offset_m, -1.0, 1.0)
+    cli.choice("--backend", args.backend, ("droid", "fake"))
+    if not args.sim_id:
+        raise UserError("--sim-id must not be empty")
     try:
         cameras = dict(kv.split("=", 1) if "=" in kv else (kv, kv) for kv in args.cameras.split(",") if kv)
     except ValueError:
         raise UserError(f"--cameras: want NAME=SERIAL,..., got '{args.cameras}'") from None
     if args.instruction and tasks and args.instruction not in tasks:
         raise UserError(f"unknown instruction '{args.instruction}' (known: {'; '.join(tasks)}; --tasks)")
+    if getattr(args, "auth_key", ""):
+        cli.in_file("--auth-key", args.auth_key)
+    return tasks, vmax, box, cameras
+
+
+def main(args: Args) -> int:
+    tasks, vmax, box, cameras = settings(args)
+    bus = open_bus(args.lcm_url, args.auth_key, args.sim_id)   # before the robot: a bad key must not move the arm
     if args.backend == "fake":
         robot = FakeRobot(cameras, args.tool_offset_m)
     elif args.backend == "droid":
         robot = DroidRobot(cameras)
     else:
         raise UserError(f"unknown backend '{args.backend}' (droid, fake)")
-    bus = Bus(args.lcm_url)
     safety = Safety(vmax, box[:3], box[3:], args.watchdog_s, args.tool_offset_m, args.binarize_gripper)
     br = Bridge(args, bus, robot, safety, tasks)
     bus.subscribe(ACTION, action_chunk_t, br.on_action)
     bus.subscribe(INSTRUCTION, instruction_t, br.on_instruction)
     bus.subscribe(SIM_CMD, sim_command_t, br.on_command)
-    br.say(f"{args.backend} robot on the bus as '{args.sim_id}', {CONTROL_HZ} Hz, tasks: {'; '.join(tasks) or 'any'}")
+    br.say(f"{args.backend} robot on the bus as '{args.sim_id}', {CONTROL_HZ} Hz, tasks: {'; '.join(tasks) or 'any'}"
+           + (f"; signed messages only (key id {bus.verifier.key_id})" if args.auth_key else ""))
     period_s, next_tick, next_info = 1.0 / CONTROL_HZ, time.monotonic(), 0.0
     t_end = time.monotonic() + args.run_s if args.run_s > 0 else math.inf
     try:
@@ -485,7 +520,7 @@ def main(args: Args) -> int:
     finally:
         br.end(event_t.END_CLOSED)
         br.say(f"{br.n_steps} steps, {br.n_clipped} speed-limited actions, {br.n_rejected} rejected and "
-               f"{br.n_stale} stale messages")
+               f"{br.n_stale} stale messages" + (f"; auth: {bus.verifier.summary()}" if args.auth_key else ""))
     return 0
 
 

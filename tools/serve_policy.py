@@ -11,25 +11,35 @@ together are batched across envs. The noise of each chunk is seeded from (--seed
 layout seed, step, instruction), so rollouts do not depend on batching or timing.
 It also answers action_sample_request_t (N chunks per instruction at one state).
 Bad input (NaN observations, unknown instructions, malformed requests) gets one
-stderr line and an ERROR event, and the process keeps serving everyone else.
+stderr line and an ERROR event, and the process keeps serving everyone else; so do
+undecodable messages (truncated, wrong type, a damaged nested physics_state_t) and a
+handler that fails on a message (simbus.Bus: counted, warnings rate-limited per channel).
+The exit line (--run-s, SIGTERM, ^C) gives the counts.
 A backend that needs cameras (openpi, docs/openpi.md) gets the frames of the
 observation's own episode and step (RESTEER_IMAGE_<CAMERA>): an observation waits
 up to --camera-timeout-s for them. An unreachable or dropped openpi server keeps
 the observations pending (one error line per outage) and is retried with backoff.
+--auth-key FILE (tools/auth.py, docs/deploy.md "Threat model and authentication"): chunks and
+events are signed (RESTEER_SIGNED_<X>), and only signed, fresh, non-replayed observations and
+camera frames are served; plain, replayed or badly signed ones are refused and counted.
 """
 from __future__ import annotations
 
+import signal
 import sys
+import threading
 import time
 import zlib
 from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
+import cli
 from cli import UserError
-from openpi_backend import Unavailable
-from simbus import (ACTION, EVENT, IMAGE_PREFIX, OBS, SAMPLE_REPLY, SAMPLE_REQUEST, Bus, answers, now_us,
-                    peek_observation)
+from openpi_backend import Unavailable, load_map
+from auth import open_bus
+from simbus import (ACTION, EVENT, IMAGE_PREFIX, OBS, SAMPLE_REPLY, SAMPLE_REQUEST, Bus, answers, decode,
+                    now_us, peek_observation)
 
 from resteer import (action_chunk_t, action_sample_reply_t, action_sample_request_t, event_t,
                      image_t, observation_t)
@@ -54,6 +64,23 @@ class Args:
     run_s: float = 0.0             # exit after this many seconds (0 = until killed)
     answer: str = "all"            # all | initial (only under the reset's instruction) | switched (only after a switch): share envs with another responder, e.g. tools/expert.py --answer switched
     gather_ms: float = 0.0         # wait up to this long after an observation for others to batch with (lock-step evaluation: more rows per call, less CPU; 0 = answer at once, for real time)
+    auth_key: str = ""             # shared key file (chmod 600): sign chunks and events, serve only signed observations and frames ("" = no authentication; docs/deploy.md)
+
+    def check(self) -> None:
+        cli.choice("--backend", self.backend, ("local", "openpi"))
+        if self.backend == "local":
+            cli.checkpoint("--checkpoint", self.checkpoint)
+        else:
+            cli.in_range("--port", self.port, 1, 65535)
+            load_map(self.openpi_map)
+        cli.positive("--openpi-timeout-s", self.openpi_timeout_s)
+        cli.nonneg("--camera-timeout-s", self.camera_timeout_s)
+        cli.nonneg("--n-execute", self.n_execute)
+        cli.in_range("--threads", self.threads, 1, 256)
+        cli.nonneg("--noise-scale", self.noise_scale)
+        cli.nonneg("--run-s", self.run_s)
+        cli.nonneg("--gather-ms", self.gather_ms)
+        answers(self.answer, None)
 
 
 BATCH_ROWS = 8  # inference batch shape, fixed
@@ -70,11 +97,8 @@ class LocalBackend:
         self.noise_scale = noise_scale
         import torch
         from policy import model as pm
-        torch.set_num_threads(threads)
-        try:
-            self.model = pm.load(checkpoint)
-        except (OSError, ValueError) as e:
-            raise UserError(f"cannot load checkpoint {checkpoint}: {e}") from None
+        torch.set_num_threads(cli.positive("--threads", threads))
+        self.model = cli.load_policy(checkpoint)   # a run directory means its policy/
         self.model.eval()
         self.pm, self.torch = pm, torch
         cfg = self.model.cfg
@@ -113,10 +137,14 @@ class LocalBackend:
         return self.model.sample(feats, tokens, n=n, seed=seed)
 
 
+MAX_REPORTED = 10_000   # (sim, env, episode, what) keys remembered for "said once per episode"
+ERRORS_SAID = 100       # the first errors each get a line (and an ERROR event); then every 1000th
+
+
 class Server:
     def __init__(self, args: Args, bus: Bus, backend):
         self.args, self.bus, self.backend = args, bus, backend
-        self.pending: dict = {}       # (sim, env) -> (latest observation needing a chunk, arrival time)
+        self.pending: dict = {}       # (sim, env, episode) -> (latest observation needing a chunk, arrival time)
         self.requests: list = []      # (sample request, arrival time), answered once its frames are here
         self.reported: set = set()    # (sim, env, episode, what): errors said once per episode
         self.down = None              # kind of the backend outage already reported (None: serving)
@@ -128,9 +156,14 @@ class Server:
         if key in self.reported:
             return
         if key:
+            if len(self.reported) >= MAX_REPORTED:   # bounded under a flood of forged ids
+                self.reported.clear()
             self.reported.add(key)
         self.n_errors += 1
-        print(f"{self.args.policy_id}: error: {msg}", file=sys.stderr)
+        if self.n_errors > ERRORS_SAID and self.n_errors % 1000:   # a flood: every 1000th is said
+            return
+        print(f"{self.args.policy_id}: error: {msg}" + (f" ({self.n_errors} errors so far)" if self.n_errors > ERRORS_SAID
+                                                         else ""), file=sys.stderr)
         e = event_t()
         e.utime, e.sim_id, e.type, e.message = now_us(), self.args.policy_id, event_t.ERROR, msg
         e.env_id = o.env_id if o is not None else -1
@@ -146,28 +179,41 @@ class Server:
             self.error(None, "server", str(e))
 
     def on_obs_raw(self, ch, data: bytes) -> None:
-        """Peek at the header first: most observations (queued actions left) need no full decode."""
-        try:
-            sim_id, env_id, _, _, over, _, queued = peek_observation(data)
-            if self.args.sim_id and sim_id != self.args.sim_id:
-                return
-            if queued or over:   # the env moved on: nothing to answer
-                self.pending.pop((sim_id, env_id), None)
-                return
-            o = observation_t.decode(data)
-        except ValueError as e:
-            self.error(None, "decode", f"{ch}: cannot decode {len(data)} bytes as observation_t: {e}")
+        """Peek at the header first: most observations (queued actions left) need no full decode.
+        Undecodable ones (BadMessage, also a damaged nested physics_state_t) are counted and
+        reported by the bus (Bus.subscribe_raw; on_bus_warning publishes the ERROR event)."""
+        sim_id, env_id, episode, step, over, _, queued = peek_observation(data)
+        if self.args.sim_id and sim_id != self.args.sim_id:
             return
-        self.on_obs(ch, o)
+        if queued or over:   # the env moved on: nothing to answer
+            self.moved_on(sim_id, env_id, episode, step)
+            return
+        self.on_obs(ch, decode(observation_t, data))
+
+    def on_bus_warning(self, ch, line: str) -> None:
+        """An undecodable message or a failed handler (rate-limited by the bus): an ERROR event too."""
+        e = event_t()
+        e.utime, e.sim_id, e.type, e.message = now_us(), self.args.policy_id, event_t.ERROR, line
+        e.env_id, e.episode_id, e.step, e.request_id = -1, -1, -1, -1
+        e.end_reason, e.instruction, e.success, e.success_step, e.n_tasks = 0, "", False, -1, 0
+        self.bus.publish(EVENT, e)
 
     def on_obs(self, ch, o) -> None:
         if self.args.sim_id and o.sim_id != self.args.sim_id:
             return
         if o.queued_actions or o.episode_over or not answers(self.args.answer, o):   # nothing for us to answer
-            self.pending.pop((o.sim_id, o.env_id), None)
+            self.moved_on(o.sim_id, o.env_id, o.episode_id, o.step)
             return
-        key = (o.sim_id, o.env_id)   # a newer observation replaces a waiting one, keeping its wait time
+        key = (o.sim_id, o.env_id, o.episode_id)   # a newer observation replaces a waiting one, keeping its wait time
         self.pending[key] = (o, self.pending[key][1] if key in self.pending else time.monotonic())
+
+    def moved_on(self, sim_id: str, env_id: int, episode: int, step: int) -> None:
+        """Forget the waiting observation of this episode if this one is from its step or later. Keyed
+        by episode, so an observation with another episode id (a forged one, or a copy of an old
+        one) never cancels the answer to the real one."""
+        p = self.pending.get((sim_id, env_id, episode))
+        if p is not None and p[0].step <= step:
+            del self.pending[(sim_id, env_id, episode)]
 
     def on_image(self, ch, img) -> None:
         if not self.args.sim_id or img.sim_id == self.args.sim_id:
@@ -191,7 +237,7 @@ class Server:
         if getattr(self.backend, "batched", True):
             try:
                 return list(zip(obs, self.backend.chunks(obs, seeds)))
-            except ValueError:  # find the bad rows, serve the rest
+            except Exception:  # a bad row (ValueError, or whatever a hostile observation causes): find it, serve the rest
                 pass
         good = []
         for i, o in enumerate(obs):
@@ -203,8 +249,10 @@ class Server:
             except Unavailable as e:
                 self.outage(e)
                 for p in obs[i:]:
-                    self.pending.setdefault((p.sim_id, p.env_id), (p, time.monotonic()))
+                    self.pending.setdefault((p.sim_id, p.env_id, p.episode_id), (p, time.monotonic()))
                 break
+            except Exception as e:   # not a ValueError, but still this row's problem: report it, serve the rest
+                self.error(o, "obs", f"env {o.sim_id}/{o.env_id} step {o.step}: {type(e).__name__}: {e}")
         return good
 
     def flush(self) -> None:
@@ -258,11 +306,16 @@ class Server:
         except Unavailable as e:
             rep.error = str(e)
             self.outage(e)
+        except Exception as e:   # a malformed request the checks above missed: answer with the error
+            rep.error = f"{type(e).__name__}: {e}"
+            rep.horizon, rep.dim, rep.n_values, rep.actions = 0, 0, 0, []
+            self.error(None, "sample", f"sample request {r.request_id} from {r.requester}: {rep.error}")
         self.bus.publish(SAMPLE_REPLY, rep)
 
 
 def main(args: Args) -> int:
     answers(args.answer, None)
+    bus = open_bus(args.lcm_url, args.auth_key, args.policy_id)   # a bad key file fails before the model loads
     if args.backend == "local":
         backend = LocalBackend(args.checkpoint, args.threads, args.noise_scale)
     elif args.backend == "openpi":
@@ -273,25 +326,32 @@ def main(args: Args) -> int:
     if args.n_execute < 0:
         raise UserError(f"--n-execute must be >= 0 (0 = the backend's), got {args.n_execute}")
     args = replace(args, n_execute=args.n_execute or getattr(backend, "n_execute", 5))
-    bus = Bus(args.lcm_url)
     srv = Server(args, bus, backend)
-    bus.lc.subscribe(OBS, srv.on_obs_raw).set_queue_capacity(10000)
+    bus.on_warning = srv.on_bus_warning   # undecodable messages, failed handlers: an ERROR event each (rate-limited)
+    bus.subscribe_raw(OBS, srv.on_obs_raw, 10000)   # with --auth-key: verified, then the inner bytes
     bus.subscribe(SAMPLE_REQUEST, action_sample_request_t, srv.on_sample_request, queue_capacity=100)
     for cam in getattr(backend, "cameras", ()):
         bus.subscribe(IMAGE_PREFIX + cam.upper(), image_t, srv.on_image, queue_capacity=1000)
-    print(f"{args.policy_id}: serving {args.backend} policy ({asdict(args)})", file=sys.stderr)
+    print(f"{args.policy_id}: serving {args.backend} policy ({asdict(args)})"
+          + (f"; signed messages only (key id {bus.verifier.key_id})" if args.auth_key else ""), file=sys.stderr)
     t_end = time.time() + args.run_s if args.run_s > 0 else float("inf")
-    while time.time() < t_end:
-        if bus.handle(0.05):
-            while bus.handle(0.0):  # drain what arrived together, then infer one batch
-                pass
-        if srv.pending and args.gather_ms > 0:   # let more envs join this batch (results do not change)
-            deadline = min(t0 for _, t0 in srv.pending.values()) + args.gather_ms / 1000
-            while len(srv.pending) < BATCH_ROWS and (left := deadline - time.monotonic()) > 0:
-                bus.handle(left)
-        srv.flush()
-    print(f"{args.policy_id}: {srv.n_chunks} chunks, {srv.n_samples} sample replies, "
-          f"{srv.n_errors} errors", file=sys.stderr)
+    stop: list = []   # SIGTERM ends the loop like --run-s, so the summary line is printed
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
+    try:
+        while time.time() < t_end and not stop:
+            if bus.handle(0.05):
+                while bus.handle(0.0):  # drain what arrived together, then infer one batch
+                    pass
+            if srv.pending and args.gather_ms > 0:   # let more envs join this batch (results do not change)
+                deadline = min(t0 for _, t0 in srv.pending.values()) + args.gather_ms / 1000
+                while len(srv.pending) < BATCH_ROWS and (left := deadline - time.monotonic()) > 0:
+                    bus.handle(left)
+            srv.flush()
+    finally:   # also on ^C: what was served, and what was survived
+        print(f"{args.policy_id}: {srv.n_chunks} chunks, {srv.n_samples} sample replies, "
+              f"{srv.n_errors} errors, {bus.error_counts()}"
+              + (f"; auth: {bus.verifier.summary()}" if args.auth_key else ""), file=sys.stderr)
     return 0
 
 

@@ -8,11 +8,15 @@
         obs = sim.act(obs, [[0, 0, 0, 0, 0, 0, -1]] * 5)
 
 Everything is single-threaded: messages are handled inside the waiting calls.
+No single message takes a process down: every subscription (Bus.subscribe, Bus.subscribe_raw, or
+bus.lc.subscribe) runs under one guard that counts undecodable messages (decode(): BadMessage) and
+failing handlers instead of raising; see Bus for what still propagates on purpose.
 """
 from __future__ import annotations
 
 import itertools
 import select
+import struct
 import sys
 import time
 from dataclasses import dataclass, field
@@ -43,6 +47,9 @@ def channel_type(channel: str):
     """The LCM type carried by a channel, or None if it is not one of ours."""
     if channel.startswith(IMAGE_PREFIX):
         return image_t
+    if channel.startswith("RESTEER_SIGNED_"):   # --auth-key: any robot-path channel, wrapped (tools/auth.py)
+        from resteer import signed_message_t
+        return signed_message_t
     if channel in (SAMPLE_REQUEST, SAMPLE_REPLY):
         from resteer import action_sample_reply_t, action_sample_request_t
         return action_sample_request_t if channel == SAMPLE_REQUEST else action_sample_reply_t
@@ -53,26 +60,107 @@ def now_us() -> int:
     return int(time.time() * 1e6)
 
 
+class BadMessage(ValueError):
+    """A message that cannot be decoded as its type: wrong type, truncated, absurd array lengths."""
+
+
+def decode(lcm_type, data: bytes):
+    """data decoded as lcm_type, or BadMessage for anything wrong with it (struct.error, ValueError,
+    UnicodeDecodeError, IndexError, OverflowError, MemoryError, ..., also inside nested types such as
+    the physics_state_t of an observation_t). The one decode path for bus and log messages."""
+    try:
+        return lcm_type.decode(data)
+    except Exception as e:
+        kind = "struct.error" if isinstance(e, struct.error) else type(e).__name__
+        raise BadMessage(f"cannot decode {len(data)} bytes as {lcm_type.__name__}: {kind}: {e}") from None
+
+
+WARN_FIRST, WARN_EVERY = 5, 1000   # warnings per channel and kind: the first 5, then every 1000th
+
+
 class Bus:
-    """An LCM handle whose subscriptions decode by type and count (not raise) bad messages."""
+    """An LCM handle on which no single message takes the process down.
+
+    The one safe path: `bus.lc` is a guarded LCM handle, so every callback subscribed on it runs
+    under one guard, whether through
+      subscribe(channel, lcm_type, handler)  handler(channel, msg), msg decoded with decode()
+      subscribe_raw(channel, handler)        handler(channel, bytes), for handlers that peek first
+                                             (peek_observation) and decode with simbus.decode()
+    or bus.lc.subscribe(channel, callback) directly (e.g. a Bus subclass adding authentication).
+    A message that cannot be decoded (BadMessage from decode() / peek_observation(), or a
+    struct.error / UnicodeDecodeError out of a raw handler) is dropped and counted in
+    decode_errors; any other Exception a handler raises is counted in handler_errors and the
+    message is dropped. Each prints one `warning:` line on stderr, rate-limited per channel and
+    kind (the first WARN_FIRST, then every WARN_EVERY-th with the count so far), and calls
+    on_warning(channel, line) if set (e.g. to publish an ERROR event). Handling goes on with the
+    next message.
+    Propagating out of handle() on purpose, to stop the tool: BaseExceptions that are not
+    Exceptions (KeyboardInterrupt, SystemExit, GeneratorExit) and the classes in Bus.FATAL
+    (cli.UserError: a tool's deliberate fatal condition, e.g. the evaluator giving up on a rollout
+    after --max-attempts). A handler that means to stop its tool raises one of these.
+    """
+    FATAL = (UserError,)
 
     def __init__(self, url: str = ""):
-        self.lc = lcm.LCM(url) if url else lcm.LCM()
+        self.lc = _GuardedLCM(lcm.LCM(url) if url else lcm.LCM(), self)
         self.decode_errors = 0
+        self.handler_errors = 0
+        self.on_warning = None        # called as on_warning(channel, line) for each warning printed
+        self._warned: dict = {}       # (channel, kind) -> count
+
+    def _warn(self, channel: str, kind: str, text: str) -> None:
+        n = self._warned[(channel, kind)] = self._warned.get((channel, kind), 0) + 1
+        if n > WARN_FIRST and n % WARN_EVERY:
+            return
+        more = (f" ({n} so far)" if n > WARN_FIRST else
+                f" (further ones on {channel}: every {WARN_EVERY}th)" if n == WARN_FIRST else "")
+        line = f"warning: {channel}: {text}{more}"
+        print(line, file=sys.stderr, flush=True)
+        if self.on_warning is not None:
+            try:
+                self.on_warning(channel, line)
+            except self.FATAL:
+                raise
+            except Exception as e:  # a failing hook must not turn a warning into a crash
+                print(f"warning: on_warning hook failed: {type(e).__name__}: {e}", file=sys.stderr)
+
+    def _guarded(self, callback):
+        """callback(channel, data) surviving anything but deliberate stops (class docstring)."""
+        def call(ch, data):
+            try:
+                callback(ch, data)
+            except self.FATAL:
+                raise
+            except (BadMessage, struct.error, UnicodeDecodeError) as e:
+                self.decode_errors += 1
+                self._warn(ch, "decode", str(e) if isinstance(e, BadMessage) else
+                           f"cannot decode {len(data)} bytes: {type(e).__name__}: {e}")
+            except Exception as e:
+                self.handler_errors += 1
+                name = getattr(callback, "__qualname__", None) or type(callback).__name__
+                self._warn(ch, "handler", f"{name} failed on a {len(data)}-byte message: "
+                           f"{type(e).__name__}: {e}")
+        call.__qualname__ = getattr(callback, "__qualname__", "handler")
+        return call
 
     def subscribe(self, channel: str, lcm_type, handler, queue_capacity: int = 10000):
-        def raw(ch, data):
-            try:
-                msg = lcm_type.decode(data)
-            except Exception as e:  # wrong type or truncated: say so once per message, go on
-                self.decode_errors += 1
-                print(f"warning: {ch}: cannot decode {len(data)} bytes as {lcm_type.__name__}: {e}",
-                      file=sys.stderr)
-                return
-            handler(ch, msg)
-        sub = self.lc.subscribe(channel, raw)
+        """handler(channel, msg) with msg decoded as lcm_type; guarded (class docstring)."""
+        def typed(ch, data):
+            handler(ch, decode(lcm_type, data))
+        typed.__qualname__ = getattr(handler, "__qualname__", "handler")
+        sub = self.lc.subscribe(channel, typed)
         sub.set_queue_capacity(queue_capacity)
         return sub
+
+    def subscribe_raw(self, channel: str, handler, queue_capacity: int = 10000):
+        """handler(channel, data: bytes); it decodes with decode() / peek_observation(); guarded."""
+        sub = self.lc.subscribe(channel, handler)
+        sub.set_queue_capacity(queue_capacity)
+        return sub
+
+    def error_counts(self) -> str:
+        """'D undecodable messages, H handler errors' for a tool's summary line."""
+        return f"{self.decode_errors} undecodable messages, {self.handler_errors} handler errors"
 
     def publish(self, channel: str, msg) -> None:
         self.lc.publish(channel, msg.encode())
@@ -84,6 +172,19 @@ class Bus:
             self.lc.handle()
             return True
         return False
+
+
+class _GuardedLCM:
+    """An lcm.LCM whose subscribe() puts every callback under its Bus's guard; the rest passes through."""
+
+    def __init__(self, lc, bus: Bus):
+        self._lc, self._bus = lc, bus
+
+    def subscribe(self, channel: str, callback):
+        return self._lc.subscribe(channel, self._bus._guarded(callback))
+
+    def __getattr__(self, name):
+        return getattr(self._lc, name)
 
 
 def obs_dict(o) -> dict:
@@ -258,16 +359,18 @@ def peek_observation(data: bytes):
     """(sim_id, env_id, episode_id, step, episode_over, instruction, queued_actions) of an encoded
     observation_t without decoding the rest (~30x faster): lets a policy skip the observations
     that need no answer. Relies on the field order of observation_t, which is never edited.
-    Raises ValueError for anything that is not an observation_t."""
+    Raises BadMessage (a ValueError) for anything that is not an observation_t."""
     import struct
     if data[:8] != _OBS_FP:
-        raise ValueError("not an observation_t (fingerprint mismatch)")
+        raise BadMessage("not an observation_t (fingerprint mismatch)")
     pos = 16  # fingerprint, utime
 
     def string():
         nonlocal pos
         (n,) = struct.unpack_from(">i", data, pos)
-        s = data[pos + 4: pos + 4 + n - 1].decode("utf-8")
+        if not 1 <= n <= len(data) - pos - 4:   # LCM strings count their NUL
+            raise struct.error(f"string length {n} at byte {pos}")
+        s = data[pos + 4: pos + 4 + n - 1].decode("utf-8", "replace")   # as observation_t.decode
         pos += 4 + n
         return s
     try:
@@ -282,5 +385,5 @@ def peek_observation(data: bytes):
         pos += 8  # task_index, instruction_step
         (queued,) = struct.unpack_from(">i", data, pos)
     except (struct.error, UnicodeDecodeError) as e:
-        raise ValueError(f"truncated observation_t: {e}") from None
+        raise BadMessage(f"truncated observation_t: {e}") from None
     return sim_id, env_id, episode_id, step, bool(over), instruction, queued

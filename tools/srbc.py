@@ -47,6 +47,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tools"))
+import cli  # noqa: E402
 import cmi  # noqa: E402
 import compare_policies  # noqa: E402
 import dataset  # noqa: E402
@@ -102,6 +103,80 @@ class Args:
     discover_s: float = 3.0        # wait this long for sims before collecting
     stop_after: str = ""           # select | collect | mix: stop the last round after this stage
 
+    def check(self) -> None:
+        if not self.init:
+            raise UserError("--init CHECKPOINT is required (the policy to fine-tune, e.g. the SteerGen one)")
+        cli.checkpoint("--init", self.init)
+        if self.collect_checkpoint:
+            cli.checkpoint("--collect-checkpoint", self.collect_checkpoint)
+        if not self.policy:
+            raise UserError("--policy: serve, bus or a command")
+        if self.policy == "bus" and self.rounds > 1:
+            raise UserError("--policy bus serves one fixed policy: use serve (or a command) for --rounds > 1")
+        if not (self.eval or self.cmi):
+            raise UserError("give --eval DIR and/or --cmi FILE")
+        for f in ("rollouts.jsonl", "summary.json") if self.eval else ():
+            cli.in_file("--eval", str(Path(self.eval) / f))
+        if self.cmi:
+            cli.in_path("--cmi", self.cmi)
+        parse_band(self.band)
+        cli.choice("--group", self.group, ("cell", "pair"))
+        cli.nonneg("--min-rollouts", self.min_rollouts)
+        if not 0 < self.cmi_fraction <= 1:
+            raise UserError(f"--cmi-fraction must be in (0, 1], got {self.cmi_fraction}")
+        cli.nonneg("--min-k", self.min_k)
+        cli.positive("--successes", self.successes)
+        cli.in_range("--attempts", self.attempts, 1, 100)   # repeat indices < 100 (the layout seed)
+        cli.in_range("--batch", self.batch, 1, 100)
+        cli.nonneg("--max-rollouts", self.max_rollouts)
+        cli.nonneg("--max-episodes", self.max_episodes)
+        cli.choice("--mix", self.mix, ("random", "stratified", "balanced"))
+        cli.choice("--strata", self.strata, ("pair", "target", "config"))
+        parse_ratio(self.ratio)
+        cli.positive("--total", self.total)
+        cli.choice("--prefix", self.prefix, ("keep", "drop"))
+        if not self.stop_after or self.rounds > 1:   # some round fine-tunes
+            for path, _ in train_bc.parse_data(self.train_data):
+                cli.in_file("--train-data", path)
+        cli.nonneg("--srbc-weight", self.srbc_weight)
+        cli.positive("--train-steps", self.train_steps)
+        cli.positive("--train-lr", self.train_lr)
+        cli.nonneg("--train-warmup", self.train_warmup)
+        cli.positive("--train-batch", self.train_batch)
+        cli.in_range("--train-threads", self.train_threads, 1, 256)
+        cli.positive("--rounds", self.rounds)
+        cli.nonneg("--seed", self.seed)
+        cli.positive("--step-limit", self.step_limit)
+        cli.nonneg("--warmup-steps", self.warmup_steps)
+        if self.sims and not all(self.sims.split(",")):
+            raise UserError(f"--sims {self.sims!r}: want a comma list of sim ids")
+        cli.nonneg("--discover-s", self.discover_s)
+        cli.choice("--stop-after", self.stop_after, ("", "select", "collect", "mix"))
+        cli.out_dir("--out", self.out)
+
+
+def parse_band(band: str, name: str = "--band") -> tuple[float, float]:
+    """(lo, hi) of --band lo:hi, 0 <= lo <= hi <= 1."""
+    try:
+        lo, hi = (float(x) for x in band.split(":"))
+    except ValueError:
+        raise UserError(f"{name} {band!r}: expected lo:hi") from None
+    if not 0 <= lo <= hi <= 1:
+        raise UserError(f"{name} {band}: want 0 <= lo <= hi <= 1")
+    return lo, hi
+
+
+def parse_ratio(ratio: str) -> dict:
+    """{pool: weight} of --ratio eval:cmi (weights >= 0, not both 0)."""
+    try:
+        r = dict(zip(POOLS, (float(x) for x in ratio.split(":"))))
+    except ValueError:
+        raise UserError(f"--ratio {ratio!r}: expected eval:cmi weights, e.g. 1:1") from None
+    if len(r) != len(POOLS) or len(ratio.split(":")) != len(POOLS) or \
+            not all(0 <= w < float("inf") for w in r.values()) or not sum(r.values()) > 0:
+        raise UserError(f"--ratio {ratio}: want two finite weights >= 0, not both 0, e.g. 1:1")
+    return r
+
 
 def write_json(path, obj) -> None:
     lcmlog.write_atomic(str(path), (json.dumps(obj, indent=1, sort_keys=True, allow_nan=False) + "\n").encode())
@@ -156,10 +231,7 @@ def load_cmi(path: str, fraction: float) -> tuple[list[dict], list[str], str]:
 
 def select(args: Args) -> dict:
     """The configurations with their pools, the task list and the inputs' hashes."""
-    try:
-        lo, hi = (float(x) for x in args.band.split(":"))
-    except ValueError:
-        raise UserError(f"--band {args.band!r}: expected lo:hi") from None
+    lo, hi = parse_band(args.band)
     if args.group not in ("cell", "pair"):
         raise UserError("--group must be cell or pair")
     pools, tasks, inputs = {}, None, {}
@@ -192,7 +264,8 @@ def start_policy(args: Args, checkpoint: str, log: Path):
     """The round's policy process (None for --policy bus), once it says it is serving."""
     if args.policy == "bus":
         return None
-    checkpoint = str(Path(checkpoint).resolve())     # the process runs in the repository root
+    # the process runs in the repository root; a run directory means its policy/
+    checkpoint = str(Path(cli.checkpoint("--collect-checkpoint", checkpoint)).resolve())
     if args.policy == "serve":
         cmd = [sys.executable, str(ROOT / "tools" / "serve_policy.py"), "--checkpoint", checkpoint,
                "--lcm-url", args.lcm_url, "--gather-ms", "10"]
@@ -224,7 +297,7 @@ def collect(args: Args, sel: dict, rdir: Path, rnd: int, checkpoint: str) -> dic
     cdir = rdir / "collect"
     ea = evaluate.Args(out=str(cdir), lcm_url=args.lcm_url, sims=args.sims, seed=args.seed + rnd,
                        step_limit=args.step_limit, warmup_steps=args.warmup_steps, discover_s=args.discover_s,
-                       record=str(cdir / "logs"), record_success_only=True)
+                       record=str(cdir / "logs"), record_success_only=True, give_up_s=300)   # our policy process
     configs = [(c["source"], c["target"], c["k"]) for c in sel["configs"]]
     planner = lambda d: plan.schedule(configs, d, args.successes, args.attempts, args.batch,  # noqa: E731
                               args.max_rollouts, args.max_episodes)
@@ -285,6 +358,7 @@ def build_dataset(episodes: list[dict], path: Path, meta_extra: dict, prefix: st
 
 
 def finetune(args: Args, init: str, srbc_path: Path, out: Path) -> str:
+    init = cli.checkpoint("--init", init)              # a run directory means its policy/
     try:
         model = json.loads((Path(init) / "config.json").read_text())
     except (OSError, ValueError) as e:
@@ -314,10 +388,7 @@ def main(args: Args) -> dict:
         raise UserError("--mix random|stratified|balanced, --strata pair|target|config")
     if args.prefix not in ("keep", "drop"):
         raise UserError("--prefix keep|drop")
-    try:
-        ratio = dict(zip(POOLS, (float(x) for x in args.ratio.split(":"))))
-    except ValueError:
-        raise UserError(f"--ratio {args.ratio!r}: expected eval:cmi weights, e.g. 1:1") from None
+    ratio = parse_ratio(args.ratio)
     out = Path(args.out)
     sel = select(args)
     config = {**{k: v for k, v in asdict(args).items() if k not in RUNTIME}, **sel["inputs"],

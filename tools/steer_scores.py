@@ -140,6 +140,21 @@ def plots(summary: dict, out_dir: str) -> list[str]:
 class Args:
     summaries: list[str] = field(default_factory=list)  # [LABEL=]summary.json files to compare (first = baseline)
 
+    def check(self) -> None:
+        import cli
+        if not self.summaries:
+            raise cli.UserError("give one or more summary.json files")
+        for p in self.summaries:
+            cli.in_file("summary", labelled(p)[1])
+
+
+def labelled(p: str) -> tuple[str, str]:
+    """(label, path) of a [LABEL=]summary.json argument; no label: the summary's directory name."""
+    label, eq, rest = p.partition("=")
+    if eq and "/" not in label:
+        return label, rest
+    return (p.rsplit("/", 2)[-2] if "/" in p else p), p
+
 
 def compare(summaries: list[dict], names: list[str]) -> str:
     f = lambda x: "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.3f}"  # noqa: E731
@@ -168,11 +183,7 @@ def main(args: Args) -> int:
         raise UserError("give one or more summary.json files")
     loaded, names = [], []
     for p in args.summaries:
-        label, eq, rest = p.partition("=")
-        if eq and "/" not in label:
-            p = rest
-        else:       # no label: the summary's directory name
-            label = p.rsplit("/", 2)[-2] if "/" in p else p
+        label, p = labelled(p)
         names.append(label)
         try:
             s = json.loads(open(p).read())
@@ -187,10 +198,12 @@ def main(args: Args) -> int:
 
 if __name__ == "__main__":
     import argparse
-    from cli import UserError
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+
+    import cli
+    p = cli.ArgParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)   # one-line errors
     p.add_argument("summaries", nargs="+", help="[LABEL=]summary.json files; the first is the baseline")
+    args = cli.check_args(Args(p.parse_args().summaries))
     try:
-        sys.exit(main(Args(p.parse_args().summaries)))
-    except UserError as e:
-        sys.exit(f"error: {e}")
+        sys.exit(main(args))
+    except cli.UserError as e:
+        cli.fail(e, 1)

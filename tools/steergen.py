@@ -59,10 +59,11 @@ import numpy as np
 import dataset
 import lcmlog
 import log_to_dataset
+import cli
 from cli import UserError
-from bridge_plan import OBJECT_OF_TASK, plan, pose_err, quat_dist, select, track_action, waypoints
+from bridge_plan import OBJECT_OF_TASK, parse_pairs, plan, pose_err, quat_dist, select, track_action, waypoints
 from expert import Expert
-from simbus import ACTION, EVENT, OBS, SIM_CMD, SIM_INFO, Bus, SimClient, now_us
+from simbus import ACTION, EVENT, OBS, SIM_CMD, SIM_INFO, Bus, SimClient, decode, now_us
 
 from resteer import action_chunk_t, event_t, observation_t, physics_state_t, sim_command_t
 
@@ -106,6 +107,34 @@ class Args:
     sim_id: str = "steergen"           # id of the daemon to use
     timeout_s: float = 30.0            # give up if the sim says nothing for this long
     save_every_s: float = 5.0          # manifest flush period while running
+
+    def check(self) -> None:
+        cli.in_file("--demos", self.demos)
+        cli.out_dir("--out", self.out)
+        cli.choice("--mode", self.mode, ("step_matched", "stage_matched"))
+        parse_pairs(self.pairs, cli.MAX_TASKS)            # again with the dataset's task count in plan()
+        if ":" in self.steps:
+            cli.slice_steps("--steps", self.steps)
+        elif not all(x.strip().isdigit() for x in self.steps.split(",")):
+            raise UserError(f"--steps {self.steps!r}: want start:stop[:stride] or a comma list of steps >= 0")
+        cli.choice("--gripper", self.gripper, ("target", "open"))
+        cli.choice("--select", self.select, ("all", "cmi", "random"))
+        if self.tuples:
+            cli.in_file("--tuples", self.tuples)
+        elif self.select == "cmi" or (self.select == "random" and not self.random_keep):
+            raise UserError(f"--select {self.select} needs --tuples low_cmi.json"
+                            + (" (or --random-keep M)" if self.select == "random" else ""))
+        for name in ("demo_pairs", "max_candidates", "follow_steps"):
+            cli.positive("--" + name.replace("_", "-"), getattr(self, name))
+        for name in ("max_pos_m", "max_quat", "max_drift_m", "timeout_s"):
+            cli.positive("--" + name.replace("_", "-"), getattr(self, name))
+        for name in ("grasp_opening_m", "settle_steps", "settle_err", "keep_err", "close_steps", "max_tuples",
+                     "window", "random_keep", "seed", "limit", "save_every_s"):
+            cli.nonneg("--" + name.replace("_", "-"), getattr(self, name))
+        cli.in_range("--envs", self.envs, 1, 4096)
+        cli.in_range("--threads", self.threads, 1, 256)
+        if not self.sim_id:
+            raise UserError("--sim-id must not be empty")
 
 
 # ---------------------------------------------------------------- execution
@@ -231,7 +260,7 @@ def run_jobs(args: Args, url: str, todo: list, a: dict, meta: dict, finish) -> N
         bus.lc.publish(SIM_CMD, data)
 
     def on_obs(ch, data):
-        o = observation_t.decode(data)
+        o = decode(observation_t, data)
         last[0] = time.time()
         job = running.get(o.env_id)
         if o.sim_id != args.sim_id or job is None or o.episode_id != job.episode or o.step <= job.answered:
@@ -252,7 +281,7 @@ def run_jobs(args: Args, url: str, todo: list, a: dict, meta: dict, finish) -> N
         bus.lc.publish(SIM_CMD if c is None else ACTION, data)
 
     def on_event(ch, data):
-        e = event_t.decode(data)
+        e = decode(event_t, data)
         job = running.get(e.env_id)
         if e.sim_id != args.sim_id or job is None or e.episode_id != job.episode:
             return
@@ -265,10 +294,13 @@ def run_jobs(args: Args, url: str, todo: list, a: dict, meta: dict, finish) -> N
         if not job.result:
             job.result = {"kept": False, "reason": f"episode ended early ({e.message})"}
         del running[e.env_id]
-        finish(job)
+        try:
+            finish(job)
+        except OSError as err:   # a full disk is fatal on purpose (UserError passes the bus's guard)
+            raise UserError(f"cannot write a bridge's results: {err}") from None
 
-    bus.lc.subscribe(OBS, lambda ch, d: safe(on_obs, ch, d)).set_queue_capacity(10000)
-    bus.lc.subscribe(EVENT, lambda ch, d: safe(on_event, ch, d)).set_queue_capacity(10000)
+    bus.subscribe_raw(OBS, on_obs)        # undecodable messages, failing handlers: counted (simbus.Bus)
+    bus.subscribe_raw(EVENT, on_event)
     while running or (budget[0] > 0 and any(queues.values())):
         for env in range(info.n_envs):
             if env not in running and queues.get(env) and budget[0] > 0:
@@ -277,13 +309,6 @@ def run_jobs(args: Args, url: str, todo: list, a: dict, meta: dict, finish) -> N
         if time.time() - last[0] > args.timeout_s:
             raise UserError(f"sim {args.sim_id} silent for {args.timeout_s:.0f} s; {len(running)} bridges lost; "
                             "re-run the same command to resume")
-
-
-def safe(fn, ch, data):
-    try:
-        fn(ch, data)
-    except (ValueError, IndexError, KeyError) as e:   # undecodable message: say so, go on
-        print(f"\nwarning: {ch}: cannot decode message ({e})", file=sys.stderr)
 
 
 def load_manifest(path: Path, config: dict) -> dict:

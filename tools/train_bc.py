@@ -76,6 +76,24 @@ class Args:
     stop_at: int = 0            # checkpoint and stop after this step (0: run to --steps)
     progress: bool = True       # progress bar on stderr
 
+    def check(self) -> None:
+        if not self.out:
+            raise cli.UserError("--out is required")
+        cli.out_dir("--out", self.out)
+        for path, _ in parse_data(self.data):
+            cli.in_file("--data", path)
+        cli.choice("--t-dist", self.t_dist, ("beta", "uniform"))
+        cli.choice("--pad", self.pad, ("hold", "repeat"))
+        for name in ("steps", "batch", "hidden", "layers", "ckpt_every", "lr"):
+            cli.positive("--" + name.replace("_", "-"), getattr(self, name))
+        cli.in_range("--threads", self.threads, 1, 256)
+        for name in ("warmup", "weight_decay", "seed", "stop_at"):
+            cli.nonneg("--" + name.replace("_", "-"), getattr(self, name))
+        cli.in_range("--min-lr-ratio", self.min_lr_ratio, 0, 1)
+        cli.in_range("--ema", self.ema, 0, 1)
+        if self.init:
+            cli.checkpoint("--init", self.init)
+
 
 def parse_data(spec: str) -> list[tuple[str, float]]:
     out = []
@@ -251,12 +269,13 @@ def main(a: Args) -> int:
     torch.manual_seed(a.seed)
     init_info = None
     if a.init:      # fine-tune: the start policy's weights AND normalization, so step 0 is that policy
+        init_dir = cli.checkpoint("--init", a.init)    # a run directory means its policy/
+        base = cli.load_policy(a.init, "--init")
         try:
-            base = pm.load(a.init)
-            with open(os.path.join(a.init, pm.WEIGHTS), "rb") as f:
-                init_info = {"path": a.init, "sha256": hashlib.sha256(f.read()).hexdigest(),
+            with open(os.path.join(init_dir, pm.WEIGHTS), "rb") as f:
+                init_info = {"path": init_dir, "sha256": hashlib.sha256(f.read()).hexdigest(),
                              "step": base.info.get("step")}
-        except (OSError, pm.CheckpointError) as e:
+        except OSError as e:
             raise cli.UserError(f"--init: {e}") from None
         if base.cfg.obs_dim != feats.shape[1] or base.cfg.action_dim != acts.shape[1] or \
                 (base.cfg.hidden, base.cfg.layers) != (a.hidden, a.layers):

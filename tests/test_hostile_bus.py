@@ -1,0 +1,134 @@
+"""A sim, a policy process and an evaluation keep running through a flood of hostile traffic on
+every channel (>= 20,000 byte-level messages, >= 3,000 well-formed hostile ones), with bounded
+memory, and the evaluation's summary is identical to the same grid run without the flood."""
+import itertools
+import json
+import random
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+from conftest import ROOT, TASKS, bus_url, sim_daemon
+from hostile import byte_level, well_formed
+
+from simbus import (ACTION, EVENT, IMAGE_PREFIX, INSTRUCTION, OBS, SAMPLE_REPLY, SAMPLE_REQUEST,
+                    SIM_CMD, SIM_INFO, Bus)
+
+N_BYTE_LEVEL, N_WELL_FORMED = 20_000, 3_000
+RATE_PER_S = 2000          # hostile messages per second (a flood, but below what drops real packets)
+GRID = ["--sources", "3,9", "--targets", "3,9", "--steps", "0:60:20", "--repeats", "3",
+        "--discover-s", "1.5", "--sims", "fuzz-target"]
+CHANNELS = [OBS, ACTION, INSTRUCTION, SIM_CMD, SIM_INFO, EVENT, SAMPLE_REQUEST, SAMPLE_REPLY,
+            IMAGE_PREFIX + "AGENTVIEW", "RESTEER_SIGNED", "SOMEONE_ELSES_CHANNEL"]
+
+
+def rss_kb(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    return 0
+
+
+class Watch(threading.Thread):
+    """Samples the resident set size of some processes until stopped."""
+
+    def __init__(self, pids):
+        super().__init__(daemon=True)
+        self.pids, self.peak, self.stop = pids, {p: 0 for p in pids}, threading.Event()
+
+    def run(self):
+        while not self.stop.is_set():
+            for p in self.pids:
+                try:
+                    self.peak[p] = max(self.peak[p], rss_kb(p))
+                except (FileNotFoundError, ProcessLookupError):
+                    pass
+            time.sleep(0.05)
+
+
+def evaluate(url, out):
+    """Run the evaluator as its own process; returns (summary without paths, peak RSS kB, stderr)."""
+    p = subprocess.Popen([sys.executable, str(ROOT / "tools" / "evaluate.py"), "--out", str(out),
+                          "--lcm-url", url, *GRID], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    w = Watch([p.pid])
+    w.start()
+    try:
+        _, err = p.communicate(timeout=240)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        _, err = p.communicate()
+        raise AssertionError("evaluation hung: " + err[-3000:]) from None
+    w.stop.set()
+    assert p.returncode == 0, err[-2000:]
+    s = json.loads((out / "summary.json").read_text())
+    s["config"].pop("out"), s["config"].pop("lcm_url")
+    return s, w.peak[p.pid], err
+
+
+def test_hostile_flood_changes_nothing(tmp_path):
+    url = bus_url()
+    with sim_daemon(url, "--envs", 4, sim_id="fuzz-target") as sim:
+        pol = subprocess.Popen([sys.executable, str(ROOT / "tools" / "serve_policy.py"), "--lcm-url", url,
+                                "--checkpoint", str(ROOT / "ckpt" / "base" / "policy")],
+                               stderr=(tmp_path / "policy.stderr").open("w"))
+        try:
+            # the reference run (it also warms both processes up); its real traffic, to truncate
+            bus, real = Bus(url), []
+            subs = [bus.lc.subscribe(ch, lambda c, d: len(d) > 8 and len(real) < 200 and real.append(d))
+                    for ch in (OBS, EVENT, SIM_INFO, ACTION)]
+            cap = threading.Event()
+            t = threading.Thread(target=lambda: [bus.lc.handle_timeout(50) for _ in iter(cap.is_set, True)])
+            t.start()
+            reference, ref_rss, _ = evaluate(url, tmp_path / "ref")
+            cap.set()
+            t.join()
+            for sub in subs:
+                bus.lc.unsubscribe(sub)
+            assert reference["num_rollouts"] == 36 and len(real) == 200
+            base = {p: rss_kb(p) for p in (sim.proc.pid, pol.pid)}
+            watch = Watch(list(base))
+            watch.start()
+            sent = {"bytes": 0, "well_formed": 0}
+            done = threading.Event()
+
+            def flood():
+                rng = random.Random(20)
+                gens = {"bytes": byte_level(CHANNELS, real, rng),
+                        "well_formed": well_formed("fuzz-target", 4, TASKS, CHANNELS, rng)}
+                t0 = time.monotonic()
+                for n in itertools.count():
+                    if done.is_set():
+                        return
+                    kind = "well_formed" if n % 7 == 0 else "bytes"
+                    ch, data = next(gens[kind])
+                    bus.lc.publish(ch, data)
+                    sent[kind] += 1
+                    if n % 50 == 0:
+                        time.sleep(max(0.0, t0 + n / RATE_PER_S - time.monotonic()))
+
+            f = threading.Thread(target=flood, daemon=True)
+            f.start()
+            fuzzed, fuzz_rss, err = evaluate(url, tmp_path / "fuzzed")
+            done.set()
+            f.join(5)
+            watch.stop.set()
+            assert sent["bytes"] >= N_BYTE_LEVEL and sent["well_formed"] >= N_WELL_FORMED, (
+                f"the evaluation ended before the flood was sent: {sent}")
+            assert sim.proc.poll() is None, "sim died: " + "\n".join(sim.stderr_lines()[-5:])
+            assert pol.poll() is None, "policy process died"
+            assert fuzzed == reference
+            for pid, name in ((sim.proc.pid, "sim"), (pol.pid, "policy")):
+                growth_mb = (watch.peak[pid] - base[pid]) / 1024
+                assert growth_mb < 20, f"{name} grew {growth_mb:.1f} MB"
+            assert (fuzz_rss - ref_rss) / 1024 < 20, "evaluator"
+            # the refusals were counted, not hidden
+            assert any("rejected" in ln for ln in sim.stderr_lines())
+        finally:
+            pol.terminate()
+            try:
+                pol.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                pol.kill()
+                pol.wait()
