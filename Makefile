@@ -75,7 +75,7 @@ $(SIM): $(wildcard sim/*.cc) $(wildcard sim/*.h) $(BUILD)/.lcmgen $(BUILD)/.apt 
 	  -lopencv_imgcodecs -lopencv_core -lEGL -lpthread
 
 # bench/sim_throughput.py's driver: the lightest zero-action LCM client
-$(BUILD)/zero-client: bench/zero_client.cc $(BUILD)/.lcmgen $(BUILD)/.apt
+$(BUILD)/zero-client: bench/zero_client.cc sim/channels.h $(BUILD)/.lcmgen $(BUILD)/.apt
 	$(CXX) -std=c++17 $(CXXFLAGS) -I$(LCMGEN)/cpp -I$(LCM_PREFIX)/include bench/zero_client.cc -o $@ \
 	  -L$(LCM_PREFIX)/lib -Wl,-rpath,$(abspath $(LCM_PREFIX)/lib) -llcm
 
@@ -93,7 +93,7 @@ demo: all
 
 # a scripted pick-and-place through the daemon, predicates per step, rendered frames
 demo-scripted: all
-	$(NETNS) $(PY) tools/demo.py
+	$(NETNS) $(PY) tools/scripted_demo.py
 
 bench: all
 	$(NETNS) $(PY) bench/sim_throughput.py

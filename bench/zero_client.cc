@@ -16,6 +16,7 @@
 #include <lcm/lcm-cpp.hpp>
 #include <string>
 
+#include "../sim/channels.h"
 #include "resteer/action_chunk_t.hpp"
 #include "resteer/observation_t.hpp"
 #include "resteer/sim_command_t.hpp"
@@ -60,7 +61,7 @@ struct Client {
     c.step_limit = 300;
     c.layout_seed = seed_base + env + 1000 * episode;
     c.warmup_steps = 10;
-    lc->publish("RESTEER_SIM_CMD", &c);
+    lc->publish(resteer_channels::SIM_CMD, &c);
   }
   void on_obs(const lcm::ReceiveBuffer*, const std::string&, const resteer::observation_t* o) {
     if (o->sim_id != sim_id) return;
@@ -73,7 +74,7 @@ struct Client {
     chunk.episode_id = o->episode_id;
     chunk.obs_step = o->step;
     chunk.instruction = o->instruction;
-    lc->publish("RESTEER_ACTION", &chunk);
+    lc->publish(resteer_channels::ACTION, &chunk);
   }
 };
 
@@ -118,7 +119,7 @@ int main(int argc, char** argv) {
   cl.chunk.n_execute = 5;
   cl.chunk.actions.assign(10, std::vector<float>(7, 0.0f));
   for (auto& a : cl.chunk.actions) a[6] = -1.0f;  // gripper open
-  lc.subscribe("RESTEER_OBS", &Client::on_obs, &cl)->setQueueCapacity(10000);
+  lc.subscribe(resteer_channels::OBS, &Client::on_obs, &cl)->setQueueCapacity(10000);
   for (int e = 0; e < envs; e++) cl.reset(e);
   auto run_for = [&](double s) {
     const int64_t end = now_us() + int64_t(s * 1e6);

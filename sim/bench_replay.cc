@@ -44,7 +44,7 @@ int Daemon::bench_replay(const std::string& path, int repeats) {
   std::map<std::tuple<std::string, int, int64_t>, resteer::observation_t> last;
   long n_obs = 0, n_bad = 0, n_other = 0;
   while (const lcm::LogEvent* ev = log.readNextEvent()) {
-    if (ev->channel != "RESTEER_OBS") continue;
+    if (ev->channel != resteer_channels::OBS) continue;
     resteer::observation_t o;
     if (o.decode(ev->data, 0, ev->datalen) != ev->datalen) {
       n_bad++;

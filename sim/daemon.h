@@ -18,6 +18,7 @@
 #include <stdexcept>
 #include <thread>
 
+#include "channels.h"
 #include "droid_kitchen.h"
 #include "joint_velocity.h"
 #include "libero_goal.h"

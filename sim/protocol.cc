@@ -91,7 +91,7 @@ void Daemon::end_episode(Env& e, int8_t reason) {
   ev.first_success_step = e.first_success;
   static const char* reasons[] = {"none", "step limit", "success", "closed", "error"};
   ev.message = std::string("episode ended: ") + reasons[reason] + (ev.success ? ", success at step " + std::to_string(ev.success_step) : ", no success");
-  lcm_.publish("RESTEER_EVENT", &ev);
+  lcm_.publish(resteer_channels::EVENT, &ev);
   e.status = reason == event_t::END_CLOSED ? sim_info_t::ENV_IDLE : sim_info_t::ENV_DONE;
   e.queue.clear();
   e.pending.clear();
@@ -166,7 +166,7 @@ void Daemon::publish_obs(Env& e, bool over, bool fresh) {
   o.task_success.assign(e.success_now.begin(), e.success_now.end());
   o.first_success_step = e.first_success;
   fill_state(d, o.state);
-  lcm_.publish("RESTEER_OBS", &o);
+  lcm_.publish(resteer_channels::OBS, &o);
   if (!fresh) return;
   steps_total_++;
   if (std::this_thread::get_id() != main_tid_)  // GL context lives on the main thread
@@ -191,7 +191,7 @@ void Daemon::publish_images(Env& e) {
     img.width = img.height = o_.camera_size;
     img.encoding = o_.jpeg_quality > 0 ? resteer::image_t::JPEG : resteer::image_t::RAW_RGB;
     img.size = int(img.data.size());
-    std::string ch = "RESTEER_IMAGE_" + c.first;
+    std::string ch = resteer_channels::IMAGE_PREFIX + c.first;
     for (auto& ch_c : ch) ch_c = char(toupper(ch_c));
     lcm_.publish(ch, &img);
   }
@@ -216,7 +216,7 @@ event_t Daemon::make_event(const Env& e, int8_t type, const std::string& msg, in
 
 void Daemon::event(const Env& e, int8_t type, const std::string& msg, int64_t request_id) {
   event_t ev = make_event(e, type, msg, request_id);
-  lcm_.publish("RESTEER_EVENT", &ev);
+  lcm_.publish(resteer_channels::EVENT, &ev);
 }
 
 void Daemon::error_event(const Env& e, const std::string& msg) {
@@ -544,5 +544,5 @@ void Daemon::publish_info() {
   }
   s.control_steps_total = steps_total_.load();
   s.rejected_messages = rejected_ + stale_;
-  lcm_.publish("RESTEER_SIM_INFO", &s);
+  lcm_.publish(resteer_channels::SIM_INFO, &s);
 }

@@ -101,9 +101,9 @@ bool Daemon::init() {
   auto sub = [&](const char* ch, void (Daemon::*h)(const lcm::ReceiveBuffer*, const std::string&)) {
     lcm_.subscribe(ch, h, this)->setQueueCapacity(10000);
   };
-  sub("RESTEER_SIM_CMD", &Daemon::on_command);
-  sub("RESTEER_ACTION", &Daemon::on_action);
-  sub("RESTEER_INSTRUCTION", &Daemon::on_instruction);
+  sub(resteer_channels::SIM_CMD, &Daemon::on_command);
+  sub(resteer_channels::ACTION, &Daemon::on_action);
+  sub(resteer_channels::INSTRUCTION, &Daemon::on_instruction);
   std::fprintf(stderr, "resteer-sim: %s ready: scene %s, %d envs, %d threads, %s, nq %d nv %d\n",
                o_.sim_id.c_str(), o_.scene.c_str(), o_.envs, o_.threads,
                o_.realtime_hz > 0 ? "real-time" : "lock-step", m_->nq, m_->nv);

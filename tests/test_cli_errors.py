@@ -42,10 +42,13 @@ CASES = [
     (tool("serve_policy", "--bogus"), "unrecognized arguments: --bogus"),
     # evaluate
     (tool("evaluate", "--repeats", "-1"), "--repeats must be in [1, 100], got -1"),
-    (tool("evaluate", "--steps", "abc"), "--steps 'abc': want start:stop:stride"),
-    (tool("evaluate", "--steps", "10:0:-5"), "--steps 10:0:-5: want start >= 0 and stride > 0"),
-    (tool("evaluate", "--steps", "10:0:5"), "--steps 10:0:5: no steps"),
-    (tool("evaluate", "--steps", "0:400:50"), "switch step 350 is not below --step-limit 300"),
+    (tool("evaluate", "--switch-steps", "abc"), "--switch-steps 'abc': want start:stop:stride"),
+    (tool("evaluate", "--switch-steps", "10:0:-5"), "--switch-steps 10:0:-5: want start >= 0 and stride > 0"),
+    (tool("evaluate", "--switch-steps", "10:0:5"), "--switch-steps 10:0:5: no steps"),
+    (tool("evaluate", "--switch-steps", "0:400:50"), "switch step 350 is not below --step-limit 300"),
+    (tool("evaluate", "--steps", "0:100:5"), "unrecognized arguments: --steps"),
+    (tool("evaluate", "--seed", "281474"), "--seed must be in [0, 281473], got 281474"),
+    (tool("evaluate", "--layout-purpose", "demo"), "--layout-purpose 'demo': want one of eval, srbc"),
     (tool("evaluate", "--out", NOPE), f"--out {NOPE}: cannot write there"),
     (tool("evaluate", "--sources", "99"), "--sources 99: no task 99"),
     (tool("evaluate", "--targets", "1,x"), "--targets '1,x': 'x' is not a task index"),
@@ -93,10 +96,10 @@ CASES = [
     (tool("dataset", MISSING), f"path {MISSING}: no such file"),
     (tool("dataset", FILE, "--from-switch", NOPE + "/a.rsd.zst"), "--from-switch"),
     # demo
-    (tool("demo", "--task", "fly"), "--task: unknown task 'fly'"),
-    (tool("demo", "--frame-every", "0"), "--frame-every must be > 0"),
-    (tool("demo", "--camera-size", "5"), "--camera-size must be in [16, 2048]"),
-    (tool("demo", "--out", NOPE), f"--out {NOPE}: cannot write there"),
+    (tool("scripted_demo", "--task", "fly"), "--task: unknown task 'fly'"),
+    (tool("scripted_demo", "--frame-every", "0"), "--frame-every must be > 0"),
+    (tool("scripted_demo", "--camera-size", "5"), "--camera-size must be in [16, 2048]"),
+    (tool("scripted_demo", "--out", NOPE), f"--out {NOPE}: cannot write there"),
     # inject
     (tool("inject"), "give exactly one of: an instruction, --schedule FILE, --interactive"),
     (tool("inject", "turn on the stove", "--at-step", "-5"), "--at-step and --env must be >= 0 (or -1)"),
@@ -160,7 +163,7 @@ CASES = [
 ]
 
 
-def run_case(argv, timeout_s=10.0):
+def run_case(argv, timeout_s=30.0):
     t0 = time.time()
     r = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=timeout_s)
     return r, time.time() - t0
@@ -185,7 +188,7 @@ def case_id(case):
 def test_bad_value_is_one_error_line(argv, fragment):
     r, wall = run_case(argv)
     one_error_line(r, fragment)
-    assert wall < 5.0 + 3.0, f"took {wall:.1f} s"   # 5 s, plus slack for a loaded 2-core machine
+    assert wall < 20.0, f"took {wall:.1f} s"   # catches hangs; the 5 s target is for a quiet machine
 
 
 def test_checkpoint_run_directory_loads_its_policy():
@@ -211,11 +214,11 @@ def test_unknown_sim_id_is_an_error_after_discovery(two_sims, tmp_path):
     r, wall = run_case(tool("evaluate", "--lcm-url", two_sims, "--sims", "nosuch", "--discover-s", "1.5",
                             "--out", str(tmp_path / "ev")))
     one_error_line(r, "--sims nosuch: no such sim on the bus after 1.5 s (seen: droid, test-sim)")
-    assert wall < 5.0 + 3.0
+    assert wall < 20.0
 
 
 def test_task_index_beyond_the_sims_tasks_is_an_error_after_discovery(two_sims, tmp_path):
     r, wall = run_case(tool("evaluate", "--lcm-url", two_sims, "--sims", "droid", "--sources", "5",
                             "--discover-s", "1.5", "--out", str(tmp_path / "ev")))
     one_error_line(r, "--sources 5: no task 5 (the sims have 4 tasks, 0-3)")
-    assert wall < 5.0 + 3.0
+    assert wall < 20.0

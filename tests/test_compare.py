@@ -23,8 +23,9 @@ def test_same_checkpoint_twice_gives_identical_columns(tmp_path, capsys):
     key = lambda r: (r["source"], r["target"], r["k"], r["repeat"])  # noqa: E731
     assert len(ra) == 10 and sorted((key(r), r["success"], r["steps"]) for r in ra) == \
         sorted((key(r), r["success"], r["steps"]) for r in rb)
-    deltas = [line.rsplit("|", 2)[1].strip() for line in table.splitlines()[2:]]
-    assert deltas and all(d in ("+0.000", "-") for d in deltas)
+    deltas = [line.rsplit("|", 2)[1].strip() for line in table.splitlines()[2:] if line.startswith("|")]
+    assert deltas and all(d in ("+0.000", "+0.000 ± 0.000", "-") for d in deltas)
+    assert (tmp_path / "score_by_switch_step.png").stat().st_size > 0
     assert (tmp_path / "comparison.md").read_text().strip() == table.strip()
     assert (tmp_path / "a" / "summary.json").exists() and list((tmp_path / "a").glob("*.png"))
 
@@ -34,3 +35,83 @@ def test_bad_arguments(tmp_path):
         compare_policies.main(compare_policies.Args(checkpoints="x,y", labels="a", out=str(tmp_path)))
     with pytest.raises(UserError, match="no policy checkpoint"):
         compare_policies.main(compare_policies.Args(checkpoints=str(tmp_path), labels="a", out=str(tmp_path)))
+
+
+# ---------------------------------------------------------------------------- steer_scores compare (no processes)
+import math  # noqa: E402
+
+import numpy as np  # noqa: E402
+import steer_scores  # noqa: E402
+
+TASKS, STEPS = ["a", "b", "c"], [0, 20]
+
+
+def _summary(rate):
+    """A summary of one rollout per (source, target, k) cell with success rate(i, j, k)."""
+    recs = [{"source": i, "target": j, "k": k, "success": rate(i, j, k)}
+            for i in range(3) for j in range(3) for k in STEPS]
+    return steer_scores.summarize(recs, TASKS, STEPS, {}), recs
+
+
+def test_paired_se_matches_hand_computation(tmp_path):
+    a, _ = _summary(lambda i, j, k: (i + j + k // 20) % 2 == 0)
+    b, recs_b = _summary(lambda i, j, k: (i * j + k) % 3 != 0)
+    ra, rb = steer_scores.cell_rates(a), steer_scores.cell_rates(b)
+    cross = [(TASKS[i], TASKS[j], str(k)) for i in range(3) for j in range(3) for k in STEPS if i != j]
+    d = np.array([rb[c] - ra[c] for c in cross])
+    m, se, n = steer_scores.paired(ra, rb, lambda c: c[0] != c[1])
+    assert n == 12 and math.isclose(m, d.mean()) and math.isclose(se, d.std(ddof=1) / math.sqrt(12))
+    table = steer_scores.compare([a, b], ["A", "B"])
+    head = next(line for line in table.splitlines() if line.startswith("| steerability"))
+    assert head.rsplit("|", 2)[1].strip() == f"{d.mean():+.3f} ± {d.std(ddof=1) / math.sqrt(12):.3f}"
+    src = [rb[c] - ra[c] for c in cross if c[0] == "b"]          # the per-source row: its own cells
+    row = next(line for line in table.splitlines() if line.startswith("| source: b"))
+    assert row.rsplit("|", 2)[1].strip() == f"{np.mean(src):+.3f} ± {np.std(src, ddof=1) / math.sqrt(len(src)):.3f}"
+    # a summary without per-cell tables: the cells come from the rollouts.jsonl next to it
+    bare = {k: v for k, v in b.items() if k != "per_task"}
+    bare["per_task"] = {t: {kk: vv for kk, vv in b["per_task"][t].items() if kk != "success_rate"} for t in TASKS}
+    (tmp_path / "rollouts.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs_b))
+    assert steer_scores.cell_rates(bare, str(tmp_path / "summary.json")) == rb
+    # neither: the difference without ±, said once
+    t2 = steer_scores.compare([a, bare], ["A", "B"], [ra, None])
+    assert head.split("|")[1] in t2 and "±" not in next(x for x in t2.splitlines()
+                                                       if x.startswith("| steerability")).rsplit("|", 2)[1]
+    assert sum("no per-cell rates" in x for x in t2.splitlines()) == 1
+
+
+def test_oracle_label_and_overlay_figure(tmp_path, capsys):
+    assert steer_scores.oracle_of(str(ROOT / "ckpt" / "resteer_x")) == "scripted expert after the switch"
+    assert steer_scores.oracle_of(str(ROOT / "ckpt" / "base" / "policy")) == ""
+    # an explicit record in a checkpoint's info, found through the init chain
+    (tmp_path / "root").mkdir()
+    (tmp_path / "root" / "config.json").write_text(json.dumps({"info": {"oracle": "simulator state"}}))
+    (tmp_path / "child").mkdir()
+    (tmp_path / "child" / "config.json").write_text(json.dumps({"info": {"init": {"path": str(tmp_path / "root")}}}))
+    assert steer_scores.oracle_of(str(tmp_path / "child")) == "simulator state"
+    a, _ = _summary(lambda i, j, k: i == j)
+    b, _ = _summary(lambda i, j, k: k == 0 or i != j)
+    for n, s in (("a", a), ("b", b)):
+        (tmp_path / n).mkdir()
+        (tmp_path / n / "summary.json").write_text(json.dumps(s))
+    plot = tmp_path / "curves.png"
+    args = steer_scores.Args([f"base={tmp_path / 'a' / 'summary.json'}", f"X={tmp_path / 'b' / 'summary.json'}"],
+                             str(plot), "," + str(ROOT / "ckpt" / "resteer_x"))
+    assert steer_scores.main(args) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("| metric | base | X [oracle] | Δ X [oracle] |")
+    assert "[oracle]: training data made with a scripted expert after the switch; not available on a robot" in out
+    assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    paths = steer_scores.plots(b, str(tmp_path / "b"), label="X [oracle]")
+    assert all(Path(p).stat().st_size > 0 for p in paths)
+
+
+def test_progress_lines_end_with_newline_off_a_terminal():
+    import io
+
+    import cli
+    buf = io.StringIO()                     # not a tty: full lines, rate-limited, the last one at done()
+    p = cli.Progress(every_s=3600, stream=buf)
+    for n in range(5):
+        p(f"x: {n}/5")
+    p.done()
+    assert buf.getvalue() == "x: 0/5\nx: 4/5\n"

@@ -46,13 +46,13 @@ def test_compare_labels_columns_and_prints_differences(tmp_path, capsys):
     assert steer_scores.main(steer_scores.Args([f"base={tmp_path}/x/summary.json", f"{tmp_path}/y/summary.json"])) == 0
     head, _, row = capsys.readouterr().out.splitlines()[:3]
     assert head == "| metric | base | y | Δ y |"                      # a label, else the directory name
-    assert row.startswith("| steerability (j != i) | 0.500") and row.endswith("| +0.500 |")
+    assert row.startswith("| steerability (j != i) | 0.500") and row.endswith("| +0.500 ± 0.500 |")   # paired over 2 cells: diffs 0, 1
     assert steer_scores.main(steer_scores.Args([f"{tmp_path}/y/summary.json"])) == 0
     head, sep, row = capsys.readouterr().out.splitlines()[:3]     # one summary: no difference columns
     assert (head, sep) == ("| metric | y |", "|---|---|") and row.endswith("| 1.000 ± 0.000 |")
 
 
-GRID = dict(sources="3,9", targets="3,9", steps="0:30:10", repeats=1, discover_s=1.5, sim_timeout_s=2.0,
+GRID = dict(sources="3,9", targets="3,9", switch_steps="0:30:10", repeats=1, discover_s=1.5, sim_timeout_s=2.0,
             stall_timeout_s=20.0)
 
 

@@ -18,7 +18,7 @@ from simbus import (ACTION, EVENT, IMAGE_PREFIX, INSTRUCTION, OBS, SAMPLE_REPLY,
 
 N_BYTE_LEVEL, N_WELL_FORMED = 20_000, 3_000
 RATE_PER_S = 2000          # hostile messages per second (a flood, but below what drops real packets)
-GRID = ["--sources", "3,9", "--targets", "3,9", "--steps", "0:60:20", "--repeats", "3",
+GRID = ["--sources", "3,9", "--targets", "3,9", "--switch-steps", "0:60:20", "--repeats", "3",
         "--discover-s", "1.5", "--sims", "fuzz-target"]
 CHANNELS = [OBS, ACTION, INSTRUCTION, SIM_CMD, SIM_INFO, EVENT, SAMPLE_REQUEST, SAMPLE_REPLY,
             IMAGE_PREFIX + "AGENTVIEW", "RESTEER_SIGNED", "SOMEONE_ELSES_CHANNEL"]

@@ -294,7 +294,7 @@ class Hostile(threading.Thread):
                 t_next = time.time() + 0.25
 
 
-SMALL = dict(sources="3", targets="3,9", steps="0:100:50", repeats=1, step_limit=200, discover_s=1.0,
+SMALL = dict(sources="3", targets="3,9", switch_steps="0:100:50", repeats=1, step_limit=200, discover_s=1.0,
              sim_timeout_s=3.0, max_attempts=2)
 
 
@@ -338,7 +338,7 @@ def test_evaluate_without_a_policy_says_so_and_gives_up(url, tmp_path):
     with sim_daemon(url, "--envs", 2, sim_id="lonely"):
         t0 = time.time()
         p = subprocess.Popen([PY, str(ROOT / "tools" / "evaluate.py"), "--out", str(tmp_path / "ev"), "--lcm-url", url,
-                              "--sources", "3", "--targets", "3", "--steps", "0:10:10", "--repeats", "2",
+                              "--sources", "3", "--targets", "3", "--switch-steps", "0:10:10", "--repeats", "2",
                               "--discover-s", "1", "--stall-timeout-s", "2", "--max-attempts", "2",
                               "--give-up-s", "15"],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -97,9 +97,7 @@ def test_schedule_predicate_trigger_fires_at_the_first_step_it_holds(tmp_path):
     """Chain: open the middle drawer, then (when it is open) put the bowl on the plate. Real-time mode
     (50 Hz): the injector has one control period to answer, so the switch lands exactly at the step s
     where the drawer predicate first held (s's observation is re-published under the new instruction).
-    In lock-step it races the expert's chunk for s and lands at s+1 or later (see tools/inject.py).
-    (drawer -> turn on the stove is not used: the expert's stove script from the open-drawer pose gets
-    stuck in 3 of 4 seeds.)"""
+    In lock-step it races the expert's chunk for s and lands at s+1 or later (see tools/inject.py)."""
     url = bus_url()
     with sim_daemon(url, "--info-hz", 10, "--realtime-hz", 50), expert(url):
         sim = client(url)
@@ -125,6 +123,60 @@ def test_schedule_predicate_trigger_fires_at_the_first_step_it_holds(tmp_path):
     assert last.task_success[BOWL] and last.step < 300
 
 
+@pytest.mark.parametrize("first, then", [("put_bowl_on_plate", "turn_on_stove"),
+                                         ("open_middle_drawer", "turn_on_stove")])
+def test_when_chain_completes_with_the_expert(tmp_path, first, then):
+    """A `when:` chain the expert must finish from a non-initial state: after the bowl is set on the plate
+    (fingers still on its rim) or the drawer pulled open (fingers hooked behind the handle), the stove
+    script first lets go and backs off upward (waypoints.disengage_phases), then turns the knob. Lock-step."""
+    from waypoints import TASKS as NAMED
+    url, a, b = bus_url(), TASKS.index(NAMED[first]), TASKS.index(NAMED[then])
+    with sim_daemon(url, "--info-hz", 10), expert(url):
+        sim = client(url)
+        seen = record(sim)
+        p = start_schedule(url, tmp_path / "chain.json", [{"instruction": then, "when": first}])
+        sim.reset(0, seed=1, instruction=TASKS[a], step_limit=300, stop_on_success=TASKS[b])
+        sim.wait(lambda: seen and seen[-1].episode_over, "the episode to end", 40)
+        fired = finish(p)
+    assert [(f["entry"], f["instruction"]) for f in fired] == [(0, TASKS[b])]
+    assert fired[0]["step"] - fired[0]["trigger_step"] in (0, 1, 2)
+    last = seen[-1]
+    assert last.instruction == TASKS[b] and last.task_success[b] and last.step < 300, \
+        f"knob at {dict(zip(last.fixture_joint_names, last.fixture_joint_pos))}"
+    assert last.first_success_step[a] >= 0
+
+
+def test_at_step_prints_its_confirmation_when_applied():
+    url = bus_url()
+    with sim_daemon(url, "--info-hz", 10), expert(url):
+        sim = client(url)
+        seen = record(sim)
+        sim.reset(0, seed=4, instruction=TASKS[BOWL], step_limit=80)
+        r = subprocess.run(INJECT + ["turn_on_stove", "--lcm-url", url, "--sim-id", "test-sim", "--env", "0",
+                                     "--at-step", "60"], capture_output=True, text=True, timeout=30)
+        sim.wait(lambda: seen and seen[-1].episode_over, "the episode to end", 20)
+    assert r.returncode == 0, r.stderr
+    assert [json.loads(x) for x in r.stdout.splitlines()] == [
+        dict(sim_id="test-sim", env=0, step=60, instruction=TASKS[STOVE])]
+    assert checked_switch(seen, TASKS[STOVE]) == 60
+
+
+def test_no_running_episode_says_how_to_start_one(tmp_path):
+    url = bus_url()
+    with sim_daemon(url, "--info-hz", 10):
+        sim = client(url)
+        sent = record(sim, INSTRUCTION, instruction_t)
+        for extra in ([], ["--at-step", "5"]):
+            r = subprocess.run(INJECT + ["turn_on_stove", "--lcm-url", url, "--sim-id", "test-sim", "--env", "0",
+                                         *extra], capture_output=True, text=True, timeout=20)
+            assert r.returncode == 1 and r.stdout == ""
+            assert r.stderr.startswith("error: no running episode on sim test-sim env 0: start one, e.g. "
+                                       "tools/record_episode.py"), r.stderr
+            assert "tools/evaluate.py" in r.stderr and len(r.stderr.splitlines()) == 1
+        sim.bus.handle(0.2)
+    assert sent == [], "nothing is published without a running episode"
+
+
 def test_unknown_instruction_refused_before_publishing(tmp_path):
     url = bus_url()
     with sim_daemon(url, "--info-hz", 10):
@@ -135,6 +187,7 @@ def test_unknown_instruction_refused_before_publishing(tmp_path):
         (tmp_path / "s.json").write_text(json.dumps([{"instruction": "turn_on_stove", "when": "fly"}]))
         bad_schedule = subprocess.run(base + ["--schedule", str(tmp_path / "s.json"), "--env", "0"],
                                       capture_output=True, text=True, timeout=20)
+        sim.reset(0, seed=1, instruction=TASKS[DRAWER], step_limit=50)   # a running episode (no policy: it waits)
         good = subprocess.run(base + ["put the bowl on the plate"], capture_output=True, text=True, timeout=20)
         t_end = time.time() + 0.5
         while time.time() < t_end:

@@ -147,3 +147,18 @@ def test_sigterm_exits_cleanly_with_the_physics_cpu_line(url):
         m = re.search(r"exit: control_steps (\d+) physics_cpu_s ([\d.]+)", last)
         assert m, last
         assert int(m.group(1)) == 20 and float(m.group(2)) > 0
+
+
+def test_cpp_channel_names_come_from_sim_channels_h_and_match_simbus():
+    """sim/channels.h is the C++ side's one list of channel names: it equals tools/simbus.py's
+    constants, and no other C++ source spells a RESTEER_ channel literal."""
+    import simbus
+    header = (ROOT / "sim" / "channels.h").read_text()
+    cpp = dict(re.findall(r'constexpr\s+const\s+char\s*\*\s*(\w+)\s*=\s*"([^"]*)"\s*;', header))
+    names = ("OBS", "ACTION", "INSTRUCTION", "SIM_CMD", "SIM_INFO", "EVENT", "SAMPLE_REQUEST", "SAMPLE_REPLY",
+             "IMAGE_PREFIX")
+    assert cpp == {n: getattr(simbus, n) for n in names}
+    sources = [*ROOT.glob("sim/*.cc"), *ROOT.glob("sim/*.h"), ROOT / "bench" / "zero_client.cc"]
+    literal = {str(p.relative_to(ROOT)): re.findall(r'"RESTEER_\w*"', p.read_text())
+               for p in sources if p.name != "channels.h"}
+    assert not any(literal.values()), {k: v for k, v in literal.items() if v}

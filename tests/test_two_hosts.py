@@ -40,7 +40,7 @@ def test_an_evaluation_served_by_sims_on_two_hosts(tmp_path):
             expert = subprocess.Popen([sys.executable, str(ROOT / "tools" / "expert.py"), "--lcm-url", URL],
                                       stderr=subprocess.DEVNULL)
             args = evaluate.Args(out=str(tmp_path / "ev"), lcm_url=URL, sources="3,9", targets="3,9",
-                                 steps="0:20:10", repeats=1, discover_s=3.0)
+                                 switch_steps="0:20:10", repeats=1, discover_s=3.0)
             assert evaluate.main(args) == 0
         recs = [json.loads(x) for x in (tmp_path / "ev" / "rollouts.jsonl").read_text().splitlines()]
         assert len(recs) == 8

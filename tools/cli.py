@@ -88,6 +88,45 @@ def run(main, cls, doc: str) -> None:
         sys.exit(130)
 
 
+class Progress:
+    """Progress lines on stderr: on a terminal each line overwrites the last (\\r); otherwise (a
+    log file, a pipe) a full newline-terminated line at most every `every_s` seconds, and the
+    last one at done(). progress(line) is called as often as one likes.
+
+        prog = cli.Progress()
+        for ...: prog(f"evaluate: {n}/{total} rollouts")
+        prog.done()
+    """
+
+    def __init__(self, every_s: float = 5.0, stream=None):
+        self.stream = stream if stream is not None else sys.stderr
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.every_s, self.last_t, self.line, self.printed = every_s, -math.inf, "", ""
+
+    def __call__(self, line: str, force: bool = False) -> None:
+        import time
+        self.line = line
+        if self.tty:
+            self.stream.write("\r" + line + "\x1b[K")
+            self.stream.flush()
+            self.printed = line
+        elif force or time.monotonic() - self.last_t >= self.every_s:
+            self.last_t = time.monotonic()
+            self.stream.write(line + "\n")
+            self.stream.flush()
+            self.printed = line
+
+    def done(self) -> None:
+        """End the progress output: the last line in full (if not printed already), a newline on a tty."""
+        if self.tty:
+            if self.printed:
+                self.stream.write("\n")
+                self.stream.flush()
+        elif self.line and self.line != self.printed:
+            self(self.line, force=True)
+        self.printed = ""
+
+
 # ---------------------------------------------------------------------------- checks for Args.check()
 N_TASKS = {"libero_goal": 10, "droid_kitchen": 4}   # tasks per scene (sim/libero_goal.h, sim/droid_kitchen.h)
 MAX_TASKS = max(N_TASKS.values())   # task indices are checked against this before a sim says its count
@@ -234,6 +273,51 @@ def checkpoint(name: str, path: str) -> str:
         return str(p / "policy")
     raise UserError(f"{name} {path}: no policy checkpoint (neither {p / 'config.json'} nor "
                     f"{p / 'policy' / 'config.json'} exists)")
+
+
+WEIGHTS_FILE = "weights.npz"   # policy/model.py WEIGHTS (not imported: that needs torch)
+
+
+def weights_sha256(path: str, name: str = "--checkpoint") -> str:
+    """The weights digest of the policy checkpoint meant by path (checkpoint()): sha256, as 64 lower-case
+    hex digits, of its weights.npz file byte for byte. policy/model.py records the same digest in the
+    checkpoint's config.json ("files") and checks it at load, so it names the weights a process loaded.
+    The one definition of a checkpoint's identity (serve_policy.py publishes it in policy_info_t)."""
+    import hashlib
+    f = Path(checkpoint(name, path)) / WEIGHTS_FILE
+    h = hashlib.sha256()
+    try:
+        with open(f, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+    except OSError as e:
+        raise UserError(f"{name} {path}: cannot read {f}: {e}") from None
+    return h.hexdigest()
+
+
+_COMMIT: dict = {}
+
+
+def code_commit() -> str:
+    """The git commit of this code (git rev-parse HEAD), + "-dirty" if tracked files have uncommitted
+    changes (git status --porcelain, untracked files ignored); "" outside a git checkout or without git.
+    Computed once per process."""
+    if "c" not in _COMMIT:
+        import subprocess
+        root = Path(__file__).resolve().parent.parent
+        try:
+            head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
+                                  timeout=10)
+            c = head.stdout.strip() if head.returncode == 0 else ""
+            if c:
+                st = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                                    capture_output=True, text=True, timeout=30)
+                if st.returncode == 0 and st.stdout.strip():
+                    c += "-dirty"
+        except (OSError, subprocess.SubprocessError):
+            c = ""
+        _COMMIT["c"] = c
+    return _COMMIT["c"]
 
 
 def load_policy(path: str, name: str = "--checkpoint"):

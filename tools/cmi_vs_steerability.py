@@ -1,4 +1,4 @@
-"""H2: does a checkpoint's CMI predict its steerability? CMI on one fixed state set vs evaluated score.
+r"""H2: does a checkpoint's CMI predict its steerability? CMI on one fixed state set vs evaluated score.
 
     .venv/bin/python tools/cmi_vs_steerability.py \
         --runs base=ckpt/base/policy:results/cmp1/base,ReSteer=ckpt/resteer/policy:results/cmp1/ReSteer,... \

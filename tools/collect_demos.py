@@ -6,8 +6,8 @@
 
 Starts a private sim daemon (--envs, --threads), or uses a running one (--lcm-url,
 --sim-id), and drives every env with the scripted expert (tools/expert.py). Each
-task runs --per-task episodes from distinct layout seeds (seed_base + 1000 * task
-+ k); an episode stops at the first step its task's predicate holds. Successes
+task runs --per-task episodes from distinct layout seeds (seeds.demo: seed_base + 1000 *
+task + k, the demo namespace, disjoint from every evaluation's); an episode stops at the first step its task's predicate holds. Successes
 are written to <out>/<task>/<seed>.lcmlog.zst (atomically); failures are listed
 per task. <out>/manifest.json records the configuration and every finished seed,
 so re-running the same command resumes where it stopped.
@@ -24,6 +24,7 @@ from pathlib import Path
 
 import cli
 import lcmlog
+import seeds
 from cli import UserError
 from expert import SCRIPTS, Expert
 from simbus import ACTION, EVENT, OBS, SIM_CMD, SIM_INFO, Bus, SimClient, decode, now_us
@@ -58,8 +59,8 @@ class Args:
         for n in ([] if self.tasks == "all" else self.tasks.split(",")):
             if n not in known:
                 raise UserError(f"--tasks: unknown task '{n}' (known: {', '.join(known)})")
-        cli.in_range("--per-task", self.per_task, 1, 1000)   # layout seeds of task t: seed_base + 1000 t + k
-        cli.nonneg("--seed-base", self.seed_base)
+        cli.in_range("--per-task", self.per_task, 1, seeds.MAX_DEMOS_PER_TASK)   # seeds.demo: k < 1000
+        cli.in_range("--seed-base", self.seed_base, 0, seeds.MAX_SEED_BASE)  # inside the demo namespace
         cli.nonneg("--expert-seed", self.expert_seed)
         cli.positive("--step-limit", self.step_limit)
         cli.nonneg("--warmup-steps", self.warmup_steps)
@@ -96,7 +97,7 @@ def main(args: Args) -> int:
     config = asdict(args)
     manifest = load_manifest(out / "manifest.json", config)
     task_ids = {n: i for i, n in enumerate(all_tasks)}
-    jobs = [(n, args.seed_base + 1000 * task_ids[n] + k) for n in names for k in range(args.per_task)]
+    jobs = [(n, seeds.demo(args.seed_base, task_ids[n], k)) for n in names for k in range(args.per_task)]
     todo = [j for j in jobs if str(j[1]) not in manifest["episodes"]]
     proc = None
     url = args.lcm_url
@@ -177,6 +178,7 @@ def run_jobs(args: Args, url: str, todo: list, manifest: dict, out: Path, total:
     bus.subscribe_raw(EVENT, on_event)
     done_before = total - len(todo)
     shown = [-1]
+    prog = cli.Progress()
     while todo or running:
         while free and todo:
             start(free.pop(0))
@@ -187,8 +189,8 @@ def run_jobs(args: Args, url: str, todo: list, manifest: dict, out: Path, total:
         if n_done != shown[0]:
             shown[0] = n_done
             rate = n_done / max(time.time() - t0, 1e-9)
-            print(f"\rcollect: {done_before + n_done}/{total} episodes, {rate:.1f}/s", end="", file=sys.stderr)
-    print(file=sys.stderr)
+            prog(f"collect: {done_before + n_done}/{total} episodes, {rate:.1f}/s")
+    prog.done()
 
 
 def report(manifest: dict, names: list, jobs: list) -> None:

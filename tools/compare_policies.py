@@ -9,7 +9,9 @@ tools/serve_policy.py on the same bus, runs tools/evaluate.py (--quick by defaul
 40, 60, 80} x all source/target pairs, 500 rollouts) into <out>/<label>/ and stops the policy.
 Each evaluation resumes where it stopped (its rollouts.jsonl), so an interrupted demo continues.
 stdout: the comparison table (tools/steer_scores.py compare: scores, standard errors,
-differences to the first checkpoint). Figures: <out>/<label>/heatmap_*.png, curve, grid.
+paired differences to the first checkpoint ± SE over their common cells; "LABEL [oracle]" and a
+footnote for a checkpoint trained on oracle data, steer_scores.oracle_of). Figures:
+<out>/<label>/heatmap_*.png, curve, grid; <out>/score_by_switch_step.png: every checkpoint's curve.
 """
 from __future__ import annotations
 
@@ -27,6 +29,7 @@ sys.path.insert(0, str(ROOT / "tools"))
 import cli  # noqa: E402
 import evaluate  # noqa: E402
 import lcmlog  # noqa: E402
+import seeds  # noqa: E402
 import steer_scores  # noqa: E402
 from cli import UserError  # noqa: E402
 
@@ -60,7 +63,7 @@ class Args:
             cli.nonneg("--noise-scale", self.noise_scale)
         cli.in_range("--envs", self.envs, 1, 4096)
         cli.in_range("--threads", self.threads, 1, 256)
-        cli.nonneg("--seed", self.seed)
+        cli.in_range("--seed", self.seed, 0, seeds.MAX_ROLLOUT_SEED)   # evaluate's layout namespace
         cli.task_list("--sources", self.sources)
         cli.task_list("--targets", self.targets)
 
@@ -119,10 +122,19 @@ def main(args: Args) -> int:
         if sim:
             sim.terminate()
             sim.wait()
-    table = steer_scores.compare(summaries, labels)
+    oracles = [steer_scores.oracle_of(cli.checkpoint("--checkpoints", c)) for c in ckpts]
+    rates = [steer_scores.cell_rates(s, str(out / x / "summary.json")) for s, x in zip(summaries, labels)]
+    shown, notes = steer_scores.oracle_labels(labels, oracles)
+    for s, x, lab in zip(summaries, labels, shown):   # evaluate.py drew them without the [oracle] label
+        if lab != x:
+            steer_scores.plots(s, str(out / x), label=lab)
+    steer_scores.plot_curves(list(zip(shown, summaries, rates)), str(out / "score_by_switch_step.png"),
+                             footnote="\n".join(notes))
+    table = steer_scores.compare(summaries, labels, rates, oracles)
     lcmlog.write_atomic(str(out / "comparison.md"), (table + "\n").encode())
     print(table)
-    print(f"compare: figures in {', '.join(str(out / x) for x in labels)}", file=sys.stderr)
+    print(f"compare: figures in {', '.join(str(out / x) for x in labels)}; all curves: "
+          f"{out / 'score_by_switch_step.png'}", file=sys.stderr)
     return 0
 
 

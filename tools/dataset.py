@@ -214,8 +214,10 @@ def main(args: Args) -> int:
 
 if __name__ == "__main__":
     import cli
-    p = cli.ArgParser(description=__doc__.split("\n")[0])   # one-line errors
+    import argparse
+    p = cli.ArgParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)   # one-line errors
     p.add_argument("path", help="dataset file (" + SUFFIX + ")")
     p.add_argument("--from-switch", default="", metavar="OUT",
-                   help="write OUT: only each episode's frames from its last instruction change on")
+                   help="write OUT: only each episode's frames from its last instruction change on "
+                   "(default: none, only the summary)")
     sys.exit(main(cli.check_args(Args(**vars(p.parse_args())))))

@@ -4,7 +4,8 @@
     .venv/bin/python tools/serve_policy.py --checkpoint ckpt/base &
     .venv/bin/python tools/evaluate.py --quick --out results/base   # markdown table on stdout
 
-The protocol (DESIGN.md): a fresh layout seeded from (source, target, k, repeat), 10
+The protocol (DESIGN.md): a fresh layout seeded from (source, target, k, repeat) in the
+--layout-purpose namespace of tools/seeds.py (eval: disjoint from every training layout), 10
 zero-action warm-up steps, up to 300 policy steps; at step k the instruction becomes
 task j's and the sim drops its action queue; success = j's predicate holds at a step
 > k (k = 0 is a plain task-j rollout). Every sim env on the bus is kept busy; each
@@ -20,7 +21,10 @@ a rollout only if it answers the rollout's own reset (request id) or switch, oth
 is warned about once and ignored; an EPISODE_END with impossible values is ignored;
 observations and chunks of unknown sims, envs or episodes are not ours. The last stderr
 line counts all of these and the bus's undecodable messages / handler errors.
-Writes <out>/summary.json, heatmaps and a per-switch-step curve.
+Writes <out>/summary.json, heatmaps and a per-switch-step curve. Provenance (docs/evaluation.md): the
+policy's announcement (RESTEER_POLICY_INFO: checkpoint, weights sha256, backend, noise scale, ...), the
+sims' builds, the code commit and seed go into summary.json "provenance" and <out>/provenance.json; two
+policies on the bus, or a resume into an --out of another policy, stop with an error.
 --cells FILE runs exactly the rollouts listed there ([[source, target, k, repeat], ...])
 instead of the grid. --record DIR writes each finished rollout's messages (sim info, its
 events, observations, action chunks, the switch) as DIR/<key>.lcmlog.zst (record_name),
@@ -39,13 +43,14 @@ from pathlib import Path
 
 import cli
 import lcmlog
+import seeds
 import steer_scores
 from cli import UserError
-from simbus import ACTION, EVENT, INSTRUCTION, OBS, SIM_CMD, SIM_INFO, Bus, now_us, peek_observation
+from simbus import ACTION, EVENT, INSTRUCTION, OBS, POLICY_INFO, SIM_CMD, SIM_INFO, Bus, now_us, peek_observation
 
-from resteer import action_chunk_t, event_t, instruction_t, sim_command_t, sim_info_t
+from resteer import action_chunk_t, event_t, instruction_t, policy_info_t, sim_command_t, sim_info_t
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2   # 2: layout seeds by purpose (tools/seeds.py); --steps renamed --switch-steps
 WAIT_S = 10.0       # nothing answered this long: say what is missing (once per quiet spell)
 MAX_ENVS = 4096     # a heartbeat announcing more envs is not believed
 MAX_HEARD = 1000    # sim ids remembered from heartbeats (a flood of forged ids stays bounded)
@@ -57,13 +62,14 @@ class Args:
     out: str = "results/eval"    # output directory (rollouts.jsonl, summary.json, figures)
     quick: bool = False          # small grid: k in {0, 20, 40, 60, 80}, 1 repeat
     single_task: int = 0         # instead of the grid: this many plain rollouts (k = 0) per target task
-    steps: str = "0:100:5"       # switch steps k as start:stop:stride
+    switch_steps: str = "0:100:5"  # switch steps k as start:stop:stride
     repeats: int = 10            # rollouts per (source, target, k)
     sources: str = "all"         # comma list of source task indices, or "all"
     targets: str = "all"         # comma list of target task indices, or "all"
     step_limit: int = 300        # policy steps per rollout
     warmup_steps: int = 10       # zero-action steps after reset
-    seed: int = 0                # layout seeds are derived from (seed, source, target, k, repeat)
+    seed: int = 0                # layout seeds are derived from (layout purpose, seed, source, target, k, repeat)
+    layout_purpose: str = "eval"  # layout seed namespace (tools/seeds.py): eval, or srbc (tools/srbc.py's training rollouts)
     lcm_url: str = ""            # LCM provider ("" = LCM default)
     sims: str = ""               # comma list of sim ids to use ("" = every sim on the bus)
     sim_timeout_s: float = 5.0   # a sim silent this long is dead: its rollouts are redone
@@ -82,8 +88,9 @@ class Args:
         cli.in_range("--repeats", self.repeats, 1, 100)
         cli.positive("--step-limit", self.step_limit)
         cli.nonneg("--warmup-steps", self.warmup_steps)
-        cli.nonneg("--seed", self.seed)
-        ks = QUICK_STEPS if self.quick else cli.slice_steps("--steps", self.steps, below=1000)
+        cli.in_range("--seed", self.seed, 0, seeds.MAX_ROLLOUT_SEED)   # inside the layout namespace
+        cli.choice("--layout-purpose", self.layout_purpose, seeds.ROLLOUT_PURPOSES)
+        ks = QUICK_STEPS if self.quick else cli.slice_steps("--switch-steps", self.switch_steps, below=seeds.MAX_K)
         if not (self.single_task or self.cells) and ks[-1] >= self.step_limit:
             raise UserError(f"switch step {ks[-1]} is not below --step-limit {self.step_limit}")
         cli.task_list("--sources", self.sources)
@@ -110,7 +117,7 @@ def grid(args: Args, n_tasks: int) -> list[tuple]:
     if args.quick:
         ks, reps = QUICK_STEPS, 1
     else:
-        ks, reps = cli.slice_steps("--steps", args.steps), args.repeats
+        ks, reps = cli.slice_steps("--switch-steps", args.switch_steps), args.repeats
     srcs, tgts = pick(args.sources, "--sources"), pick(args.targets, "--targets")
     return [(i, j, k, r) for i in srcs for j in tgts for k in ks for r in range(reps)], ks
 
@@ -128,10 +135,11 @@ def read_cells(path: str, n_tasks: int) -> tuple[list[tuple], list[int], str]:
     if not ok:
         raise UserError(f"--cells {path}: expected a JSON list of [source, target, k, repeat] integer lists")
     keys = [tuple(c) for c in cells]
-    bad = [c for c in keys if not (0 <= c[0] < n_tasks and 0 <= c[1] < n_tasks and 0 <= c[2] < 1000
-                                   and 0 <= c[3] < 100)]
-    if bad:  # the layout seed formula needs k < 1000 and repeat < 100
-        raise UserError(f"--cells {path}: bad cell {list(bad[0])} ({n_tasks} tasks, k < 1000, repeat < 100)")
+    bad = [c for c in keys if not (0 <= c[0] < n_tasks and 0 <= c[1] < n_tasks and 0 <= c[2] < seeds.MAX_K
+                                   and 0 <= c[3] < seeds.MAX_REPEATS)]
+    if bad:  # the layout seed formula (tools/seeds.py) needs k < 1000 and repeat < 100
+        raise UserError(f"--cells {path}: bad cell {list(bad[0])} ({n_tasks} tasks, k < {seeds.MAX_K}, "
+                        f"repeat < {seeds.MAX_REPEATS})")
     return keys, sorted({k[2] for k in keys}), hashlib.sha256(raw).hexdigest()
 
 
@@ -141,8 +149,80 @@ def record_name(key: tuple) -> str:
     return f"src{i:02d}_tgt{j:02d}_k{k:03d}_r{r:02d}.lcmlog.zst"
 
 
-def layout_seed(seed: int, i: int, j: int, k: int, r: int) -> int:
-    return seed * 10**9 + i * 10**7 + j * 10**5 + k * 10**2 + r
+PROVENANCE = "provenance.json"   # <out>/provenance.json: what the rollouts of out/ were run with
+PROVENANCE_VERSION = 1
+POLICY_GRACE_S = 5.0   # rollouts answered this long without a policy announcement: warn (once)
+POLICY_FIELDS = ("policy_id", "backend", "checkpoint", "weights_sha256", "noise_scale", "n_execute", "seed",
+                 "answer", "code_commit")   # policy_info_t, as recorded
+IDENTITY = ("weights_sha256", "backend", "checkpoint", "noise_scale", "n_execute", "seed")   # "the same policy"
+
+
+def policy_dict(m) -> dict:
+    """The recorded fields of a policy_info_t (utime is volatile: not recorded)."""
+    return {f: getattr(m, f) for f in POLICY_FIELDS}
+
+
+def policy_identity(p: dict) -> tuple:
+    return tuple(p.get(f) for f in IDENTITY)
+
+
+def describe(p: dict) -> str:
+    """One policy for an error line: checkpoint, weights digest and the settings that differ between runs."""
+    return (f"{p.get('backend')} {p.get('checkpoint')!r} (weights sha256 {p.get('weights_sha256') or '-'}, "
+            f"noise scale {p.get('noise_scale')}, n_execute {p.get('n_execute')}, seed {p.get('seed')})")
+
+
+def check_same_policy(old, new: dict, where: str) -> None:
+    """UserError if a recorded policy (None: unknown, accepted) is not the same policy as new."""
+    if old is not None and policy_identity(old) != policy_identity(new):
+        raise UserError(f"{where} policy {describe(old)}, but the policy on the bus is {describe(new)}; "
+                        "use another --out")
+
+
+def read_provenance(path: Path) -> dict:
+    """A provenance.json ({} if there is none; UserError if it is unreadable)."""
+    if not path.exists():
+        return {}
+    try:
+        p = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise UserError(f"{path}: unreadable: {e}; move it away (or use another --out)") from None
+    if not isinstance(p, dict):
+        raise UserError(f"{path}: not a provenance record; move it away (or use another --out)")
+    return p
+
+
+def sim_entry(s) -> dict:
+    """A sim's provenance: its id, build (sim_info_t.version, e.g. "resteer-sim 0.1.0") and scene."""
+    return {"sim_id": s.sim_id, "version": s.version, "scene": s.scene}
+
+
+def protocol(args) -> str:
+    """quick, single_task, full (the default grid) or custom (--cells, or other grid settings)."""
+    if args.cells:
+        return "custom"
+    if args.single_task:
+        return "single_task"
+    if args.quick:
+        return "quick"
+    dflt = Args()
+    grid_fields = ("switch_steps", "steps", "repeats", "sources", "targets", "step_limit", "warmup_steps")
+    same = all(getattr(args, f) == getattr(dflt, f) for f in grid_fields if hasattr(dflt, f))
+    return "full" if same else "custom"
+
+
+def summary_provenance(ev, records: list[dict]) -> dict:
+    """summary.json's provenance: identical for two runs of the same policy and code. Sims are named by
+    build and scene only (which sim ids, hosts or envs ran a rollout changes no result; <out>/provenance.json
+    and run_stats.json keep the ids)."""
+    prov = ev.provenance()
+    used = {r.get("sim_id") for r in records}
+    builds = {(e["version"], e["scene"]) for sid, e in prov["sims"].items() if sid in used}
+    if used - set(prov["sims"]):
+        builds.add(("unknown", "unknown"))   # a record of a sim whose heartbeat was never recorded
+    return {"policy": prov["policy"], "sims": [{"version": v, "scene": sc} for v, sc in sorted(builds)],
+            "evaluator_commit": prov["evaluator_commit"], "seed": prov["seed"], "protocol": prov["protocol"],
+            "format_version": PROVENANCE_VERSION}
 
 
 def read_records(path: Path) -> dict:
@@ -163,6 +243,21 @@ def read_records(path: Path) -> dict:
     with open(path, "r+b") as f:
         f.truncate(good)
     return done
+
+
+def check_seeds(args: Args, done: dict, out: Path) -> None:
+    """UserError unless every record was run on the layout its key has now (seeds.rollout with
+    --layout-purpose and --seed): records of an older evaluate.py, another --seed or another purpose
+    would mix layouts."""
+    for key, rec in done.items():
+        try:
+            ok = rec.get("seed") == seeds.rollout(args.layout_purpose, args.seed, *key)
+        except ValueError:
+            ok = False
+        if not ok:
+            raise UserError(f"{out / 'rollouts.jsonl'}: rollout {list(key)} ran on layout seed {rec.get('seed')}, not "
+                            f"the {args.layout_purpose} layout of --seed {args.seed} (made by an older evaluate.py, or "
+                            "with other settings); its records would mix layouts: use another --out")
 
 
 class Evaluator:
@@ -189,6 +284,11 @@ class Evaluator:
         self.t_run = time.time()    # start of the current run_rollouts (or connect)
         self.no_sim_t = None        # since when no usable sim is on the bus
         self.said: dict = {}        # waiting line -> the quiet spell it was said for
+        self.policy = None          # the answering policy's announcement (policy_dict), once heard
+        self.first_answer_t = None  # when a policy first answered one of our rollouts
+        self.prov_path = out / PROVENANCE
+        self.recorded = read_provenance(self.prov_path)   # what out/ was started with (resume check)
+        self.sim_prov: dict = dict(self.recorded.get("sims") or {})   # sim id -> {sim_id, version, scene}
 
     def on_info(self, ch, s) -> None:
         if len(self.heard) < MAX_HEARD:
@@ -207,6 +307,9 @@ class Evaluator:
         if not self.tasks:
             self.tasks, self.names = list(s.task_instructions), list(s.task_names)
         now = time.time()
+        if self.sim_prov.get(s.sim_id) != sim_entry(s) and len(self.sim_prov) < MAX_HEARD:   # provenance: sim builds
+            self.sim_prov[s.sim_id] = sim_entry(s)
+            self.save_provenance()
         sim = self.sims.setdefault(s.sim_id, {"seen": now, "progress": {}, "answered_t": now})
         sim["info"], sim["seen"] = s, now
         for env in range(s.n_envs):  # progress of our rollouts (heartbeat env_step)
@@ -256,8 +359,47 @@ class Evaluator:
             return "has other tasks; not used"
         return ""
 
+    def on_policy_info(self, ch, m) -> None:
+        """A policy's announcement: adopted if it is the first (and matches what out/ was started with),
+        an error if another policy answers on the same bus (its chunks would mix into the records)."""
+        p = policy_dict(m)
+        if self.policy is None:
+            check_same_policy(self.recorded.get("policy"), p, f"{self.out} holds rollouts of")
+            self.policy = p
+            self.save_provenance()
+        elif policy_identity(p) != policy_identity(self.policy):
+            raise UserError(f"two policies answer on the bus: {describe(self.policy)} and {describe(p)} "
+                            f"(policy ids {self.policy['policy_id']!r}, {p['policy_id']!r}); their chunks would mix "
+                            "in one evaluation: stop one of them")
+
+    def provenance(self) -> dict:
+        """<out>/provenance.json: the policy (announced now, else recorded), every sim used, the code."""
+        return {"format": "resteer-eval-provenance", "format_version": PROVENANCE_VERSION,
+                "policy": self.policy or self.recorded.get("policy"),
+                "sims": dict(sorted(self.sim_prov.items())), "evaluator_commit": cli.code_commit(),
+                "seed": self.args.seed, "protocol": protocol(self.args)}
+
+    def save_provenance(self) -> None:
+        lcmlog.write_atomic(str(self.prov_path), json.dumps(self.provenance(), indent=1).encode())
+
+    def may_start(self, now: float) -> bool:
+        """Resuming an out/ with a recorded policy: start rollouts once the policy on the bus has been
+        checked against it (or POLICY_GRACE_S passed without an announcement), so a different policy is
+        refused before it adds a record."""
+        return self.policy is not None or not self.recorded.get("policy") or now - self.t_run >= POLICY_GRACE_S
+
+    def warn_anonymous(self, now: float, grace: float = POLICY_GRACE_S) -> None:
+        """Once: rollouts are answered but no policy has announced itself within POLICY_GRACE_S."""
+        if self.policy is None and self.first_answer_t is not None and now - self.first_answer_t >= grace \
+                and "anonymous" not in self.warned:
+            self.warned.add("anonymous")
+            print("\nwarning: no policy announces itself: results cannot be traced to a checkpoint (nothing on "
+                  "RESTEER_POLICY_INFO; provenance records policy null)", file=sys.stderr)
+
     def answered(self, ro, now: float) -> None:
         """A policy moved rollout ro on (a step past 0, or its end)."""
+        if self.first_answer_t is None:
+            self.first_answer_t = now
         ro["answered"] = True
         self.answered_t = now
         sim = self.sims.get(ro["where"][0])
@@ -365,7 +507,8 @@ class Evaluator:
                                   if e.end_reason != event_t.END_ERROR else f"{e.sim_id}/{e.env_id}: {e.message}")
             self.keep(ro, 1 << 40, ch, e.encode())
             self.answered(ro, time.time())
-            rec = {"source": i, "target": j, "k": k, "repeat": r, "seed": ro["seed"], "success": bool(e.success),
+            rec = {"source": i, "target": j, "k": k, "repeat": r, "seed": ro["seed"],
+                   "layout_purpose": self.args.layout_purpose, "success": bool(e.success),
                    "success_step": e.success_step, "steps": e.step, "end_reason": int(e.end_reason),
                    "first_success_step": list(e.first_success_step), "sim_id": e.sim_id, "env_id": e.env_id,
                    "attempt": ro["attempt"]}
@@ -396,7 +539,7 @@ class Evaluator:
 
     def start(self, sim_id: str, env: int, key: tuple) -> None:
         i, j, k, r = key
-        seed = layout_seed(self.args.seed, i, j, k, r)
+        seed = seeds.rollout(self.args.layout_purpose, self.args.seed, i, j, k, r)   # the one formula
         attempt = self.attempts.get(key, 0)
         episode = seed * 16 + self.tries.get(key, 0) % 16   # a new id per start: late events of the last one are not ours
         self.tries[key] = self.tries.get(key, 0) + 1
@@ -438,7 +581,7 @@ class Evaluator:
                     self.close(sim_id, env)
                     self.retry(ro, f"{sim_id}/{env}: no progress for {self.args.stall_timeout_s:.0f} s",
                                counted=ro.get("answered", False))
-                elif ro is None and self.todo:
+                elif ro is None and self.todo and self.may_start(now):
                     self.start(sim_id, env, self.todo.pop(0))
 
     def close(self, sim_id: str, env: int) -> None:
@@ -493,6 +636,7 @@ def connect(args: Args, out: Path) -> Evaluator:
     ev = Evaluator(args, bus, [], out, 0)
     bus.subscribe(SIM_INFO, sim_info_t, ev.on_info)
     bus.subscribe(EVENT, event_t, ev.on_event)
+    bus.subscribe(POLICY_INFO, policy_info_t, ev.on_policy_info)
     if args.record:
         bus.subscribe_raw(OBS, ev.on_obs_raw)
         bus.subscribe(ACTION, action_chunk_t, ev.on_action)
@@ -514,27 +658,48 @@ def connect(args: Args, out: Path) -> Evaluator:
 def run_rollouts(ev: Evaluator, keys: list) -> list[dict]:
     """Runs the rollouts of keys not finished yet (out/rollouts.jsonl); returns the records of keys."""
     done = read_records(ev.out / "rollouts.jsonl")
+    check_seeds(ev.args, done, ev.out)
     ev.todo[:] = [key for key in keys if not ev.finished(key, done)]
     ev.total = len(keys)
     n_done, n0 = len(keys) - len(ev.todo), ev.n_new
     print(f"evaluate: {len(keys)} rollouts ({n_done} done), sims: {', '.join(ev.sims)}", file=sys.stderr)
     t0, shown, redone0 = time.time(), -1, ev.redone
+    prog = cli.Progress()
     ev.t_run = t0
     while ev.todo or ev.running:
         ev.bus.handle(0.05)
         ev.tick()
         ev.watch()
+        ev.warn_anonymous(time.time())
         if ev.n_new != shown:
             shown = ev.n_new
             rate = (ev.n_new - n0) / max(time.time() - t0, 1e-9)
-            print(f"\revaluate: {n_done + ev.n_new - n0}/{len(keys)} rollouts, {rate:.2f}/s, "
-                  f"{sum(s['info'].n_envs for s in ev.sims.values())} envs", end="", file=sys.stderr)
-    print(file=sys.stderr)
+            prog(f"evaluate: {n_done + ev.n_new - n0}/{len(keys)} rollouts, {rate:.2f}/s, "
+                 f"{sum(s['info'].n_envs for s in ev.sims.values())} envs")
+    prog.done()
+    ev.warn_anonymous(time.time(), grace=0)   # a short run: said at its end
     print(f"evaluate: {ev.n_new - n0} new rollouts, {ev.redone - redone0} redone; ignored: {ev.foreign} foreign "
           f"rejections, {ev.ignored_infos} contradicting heartbeats, {ev.ignored_events} impossible events; "
           f"{ev.bus.error_counts()}", file=sys.stderr)
     records = read_records(ev.out / "rollouts.jsonl")
     return [records[key] for key in keys]
+
+
+def resume_config(out: Path, config: dict) -> None:
+    """Writes out/config.json, or checks that the one there is of this evaluation (UserError if not:
+    another format, i.e. other layout seeds, or other settings; its records would be mixed in)."""
+    cfg_path = out / "config.json"
+    if cfg_path.exists():
+        old = json.loads(cfg_path.read_text())
+        if old.get("format_version") != FORMAT_VERSION:   # older layouts: its records would mix layouts with ours
+            raise UserError(f"{out} holds an evaluation of format {old.get('format_version')} (other layout seeds), "
+                            f"not {FORMAT_VERSION}; use another --out")
+        same = ("quick", "single_task", "switch_steps", "repeats", "sources", "targets", "step_limit",
+                "warmup_steps", "seed", "layout_purpose", "cells_sha256")
+        if any(old.get(k) != config.get(k) for k in same):
+            raise UserError(f"{out} holds an evaluation with other settings; use another --out")
+    else:
+        lcmlog.write_atomic(str(cfg_path), json.dumps(config, indent=1).encode())
 
 
 def main(args: Args) -> int:
@@ -549,24 +714,19 @@ def main(args: Args) -> int:
               "format_version": FORMAT_VERSION}
     if cells_sha:
         config["cells_sha256"] = cells_sha
-    cfg_path = out / "config.json"
-    if cfg_path.exists():
-        old = json.loads(cfg_path.read_text())
-        same = ("quick", "single_task", "steps", "repeats", "sources", "targets", "step_limit", "warmup_steps",
-                "seed", "cells_sha256")
-        if any(old.get(k) != config.get(k) for k in same):
-            raise UserError(f"{out} holds an evaluation with other settings; use another --out")
-    else:
-        lcmlog.write_atomic(str(cfg_path), json.dumps(config, indent=1).encode())
+    resume_config(out, config)
+    ev.save_provenance()   # at the start: a resume into out/ checks its policy against this record
     t0 = time.time()
     records = run_rollouts(ev, keys)
     summary = steer_scores.summarize(records, ev.names, ks, config)
     summary["task_instructions"] = ev.tasks
+    summary["provenance"] = summary_provenance(ev, records)   # no timestamps, no sim ids: stable across runs
     lcmlog.write_atomic(str(out / "summary.json"), json.dumps(summary, indent=1).encode())
     stats = {"wall_s": time.time() - t0, "new_rollouts": ev.n_new, "redone_rollouts": ev.redone,
              "sims": {k: v["info"].n_envs for k, v in ev.sims.items()}, "foreign_rejections": ev.foreign,
              "ignored_heartbeats": ev.ignored_infos, "ignored_events": ev.ignored_events,
-             "decode_errors": ev.bus.decode_errors, "handler_errors": ev.bus.handler_errors}
+             "decode_errors": ev.bus.decode_errors, "handler_errors": ev.bus.handler_errors,
+             "sim_builds": ev.provenance()["sims"]}
     lcmlog.write_atomic(str(out / "run_stats.json"), json.dumps(stats, indent=1).encode())
     steer_scores.plots(summary, str(out))
     print(steer_scores.markdown(summary))

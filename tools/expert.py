@@ -2,7 +2,7 @@
 
     build/resteer-sim --envs 8 --threads 2 &
     .venv/bin/python tools/expert.py --randomize &           # now any tool can reset envs
-    .venv/bin/python tools/demo.py --lcm-url '' ...          # e.g. the collector, the evaluator
+    .venv/bin/python tools/collect_demos.py ...               # e.g. the collector, the evaluator
 
 For every env whose observation has no queued actions, it looks up the waypoint
 script of the instruction in force for the observation's scene (libero_goal:
@@ -70,6 +70,8 @@ class Expert:
         cur = self.drivers.get((o.sim_id, o.env_id))
         if cur is None or cur[0] != key:
             state: dict = {}
+            if o.instruction_step > 0 and o.scene != "droid_kitchen":  # a switch: disengage first (waypoints.py)
+                state["switched"] = o.gripper_command
             if self.randomize:
                 base = o.layout_seed if o.layout_seed >= 0 else o.episode_id
                 state["rng"] = np.random.default_rng(

@@ -8,8 +8,10 @@
 
 Instructions are checked against the sims' RESTEER_SIM_INFO heartbeats (task_instructions); a task
 name (`turn_on_stove`) or number (`9`) stands for its instruction. An unknown one is refused with the
-known list (one `error:` line, exit 1) before anything is published. Now / --at-step print one JSON
-line per env that applied it within --confirm-s; a switch the sim rejects exits 1.
+known list (one `error:` line, exit 1) before anything is published, and so is a target with no running
+episode (the error says how to start one). Now prints one JSON line per env that applied it within
+--confirm-s; --at-step K waits until step K (or the episode's end, or --timeout-s) and prints the line
+when the switch is applied. A switch the sim rejects, or that no env applied, exits 1.
 
 --schedule FILE, a JSON list fired in order for each followed env (--env N: that env, waiting for an
 episode if none runs; else every env running one now), bound to that episode:
@@ -71,7 +73,7 @@ class Args:
     wait_s: float = 5.0        # how long to wait for a sim's heartbeat
     listen_s: float = 1.1      # every sim: collect heartbeats this long after the first (they come at 1 Hz)
     confirm_s: float = 0.5     # now / --at-step: wait this long for the sims' applied / rejected events
-    timeout_s: float = 0.0     # --schedule: give up after this many seconds (0 = never)
+    timeout_s: float = 0.0     # --schedule, --at-step: give up after this many seconds (0 = never; --at-step: until the episode ends)
     auth_key: str = ""         # shared key file (chmod 600): sign instructions, believe only signed heartbeats, observations, events ("" = no authentication; docs/deploy.md)
 
     def check(self) -> None:
@@ -154,25 +156,66 @@ def is_rejected_instruction(e) -> bool:
     return e.type == event_t.REJECTED_INPUT and e.message.startswith(INSTRUCTION + ":")
 
 
+def running_envs(sims: dict, targets, env: int) -> list:
+    """(sim_id, env) of the target envs whose heartbeat says an episode is running."""
+    return [(sid, e) for sid in targets for e, st in enumerate(sims[sid].env_status) if st in RUNNING and env in (-1, e)]
+
+
+def no_episode(bus: Bus, sims: dict, targets, args: Args) -> None:
+    """Refuse (UserError, with how to start one) unless a target env runs an episode; a heartbeat that says
+    none may be up to one heartbeat period old, so a fresh one is awaited before refusing."""
+    if running_envs(sims, targets, args.env):
+        return
+    fresh: dict = {}
+    sub = bus.subscribe(SIM_INFO, sim_info_t, lambda ch, m: m.sim_id in targets and fresh.setdefault(m.sim_id, m))
+    t_end = time.time() + 1.1
+    while time.time() < t_end and len(fresh) < len(targets):
+        bus.handle(0.05)
+    bus.lc.unsubscribe(sub)
+    sims.update(fresh)
+    if not running_envs(sims, targets, args.env):
+        where = f"sim {' / '.join(targets)} {'env ' + str(args.env) if args.env >= 0 else 'any env'}"
+        raise UserError(f"no running episode on {where}: start one, e.g. tools/record_episode.py --seed 3 "
+                        f"(with tools/expert.py or tools/serve_policy.py running) or tools/evaluate.py")
+
+
 def inject_now(bus: Bus, sims: dict, args: Args) -> int:
+    """Now (--at-step -1): wait --confirm-s for the envs' APPLIED events; --at-step K: until each running
+    target env applied it at K (or its episode ended, or --timeout-s). One JSON line per applied env."""
     targets = targets_for(args.instruction, sims)
+    no_episode(bus, sims, targets, args)
+    running = running_envs(sims, targets, args.env)
     events: list = []
     bus.subscribe(EVENT, event_t, lambda ch, e: e.sim_id in targets and events.append(e))
     for sid, text in targets.items():
         publish(bus, sid, args.env, text, args.at_step)
-    running = sum(st in RUNNING for sid in targets for e, st in enumerate(sims[sid].env_status)
-                  if args.env in (-1, e))
-    applied = lambda: [e for e in events if e.type == event_t.INSTRUCTION_APPLIED]  # noqa: E731
-    t_end = time.time() + args.confirm_s
-    while time.time() < t_end and (args.at_step >= 0 or len(applied()) < running):
+    printed: set = set()
+
+    def report() -> None:
+        for e in events:
+            if e.type == event_t.INSTRUCTION_APPLIED and (e.sim_id, e.env_id) not in printed:
+                printed.add((e.sim_id, e.env_id))
+                print(json.dumps(dict(sim_id=e.sim_id, env=e.env_id, step=e.step, instruction=targets[e.sim_id])),
+                      flush=True)
+
+    def settled() -> set:   # envs that applied it, refused it, or (--at-step) ended their episode first
+        return {(e.sim_id, e.env_id) for e in events if e.type == event_t.INSTRUCTION_APPLIED
+                or is_rejected_instruction(e) or (args.at_step >= 0 and e.type == event_t.EPISODE_END)}
+    if args.at_step >= 0:
+        print(f"inject: waiting for step {args.at_step} on {', '.join(f'{s}/{e}' for s, e in running)}",
+              file=sys.stderr, flush=True)
+        t_end = time.time() + args.timeout_s if args.timeout_s > 0 else float("inf")
+    else:
+        t_end = time.time() + args.confirm_s
+    while time.time() < t_end and not settled() >= set(running):
         bus.handle(0.05)
-    for e in applied():
-        print(json.dumps(dict(sim_id=e.sim_id, env=e.env_id, step=e.step, instruction=targets[e.sim_id])), flush=True)
+        report()
     bad = [f"sim {e.sim_id} env {e.env_id}: {e.message}" for e in events if is_rejected_instruction(e)]
     if bad:
         raise UserError("rejected: " + "; ".join(bad))
-    if args.at_step < 0 and not applied():
-        print(f"warning: no env applied it within {args.confirm_s} s (no running episode?)", file=sys.stderr)
+    if not printed:
+        raise UserError(f"no env applied it within --confirm-s {args.confirm_s} s" if args.at_step < 0 else
+                        f"no env applied it at step {args.at_step}: its episode ended first, or --timeout-s")
     return 0
 
 

@@ -147,6 +147,10 @@ def write(path: str, events, level: int = 9) -> None:
 
 
 if __name__ == "__main__":
+    if len(sys.argv) != 2 or sys.argv[1] in ("-h", "--help"):
+        print("usage: lcmlog.py [-h] LOG\n\n" + __doc__, file=sys.stdout if "-h" in sys.argv[1:2] or
+              "--help" in sys.argv[1:2] else sys.stderr)
+        sys.exit(0 if sys.argv[1:2] in (["-h"], ["--help"]) else 2)
     counts: dict[str, int] = {}
     try:
         for ev in read(sys.argv[1]):

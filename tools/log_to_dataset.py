@@ -81,6 +81,9 @@ def find_logs(inputs: list[str]) -> list[tuple[str, str]]:
     return sorted(found.items())
 
 
+PROGRESS = cli.Progress()   # the event counter of --progress (one line per ~5 s when stderr is no terminal)
+
+
 def read_episodes(path: str, stats: dict, infos: dict, progress: str | None, on_close) -> str | None:
     """Streams one log: calls on_close(episode) for every episode seen (complete or not),
     as soon as it is over; returns the damage message (or None)."""
@@ -99,7 +102,7 @@ def read_episodes(path: str, stats: dict, infos: dict, progress: str | None, on_
         for n, ev in enumerate(lcmlog.read(path)):
             stats["events"] += 1
             if progress is not None and n % 2000 == 0:
-                print(f"\r{progress} {n} events".ljust(79), end="", file=sys.stderr, flush=True)
+                PROGRESS(f"{progress} {n} events".ljust(79))
             t = DECODE.get(ev.channel)
             if t is None:
                 continue
@@ -280,7 +283,7 @@ def convert(args: Args) -> tuple[dict, dict]:
             sims.append(key[0])
             names.append(name)
     if args.progress:
-        print(file=sys.stderr)
+        PROGRESS.done()
     for ch, n in sorted(stats["undecodable"].items()):
         print(f"warning: {n} undecodable messages on {ch}", file=sys.stderr)
     if not episodes:
@@ -327,10 +330,10 @@ if __name__ == "__main__":
     import argparse
     p = cli.ArgParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)   # one-line errors
     p.add_argument("inputs", nargs="+", help="log files or directories")
-    p.add_argument("--out", required=True, help="dataset file to write (.rsd.zst)")
-    p.add_argument("--source", choices=SOURCES, default="demo", help="origin of the episodes")
-    p.add_argument("--only-success", action="store_true", help="keep only successful episodes")
-    p.add_argument("--no-progress", action="store_true", help="no progress counter on stderr")
+    p.add_argument("--out", required=True, help="dataset file to write (.rsd.zst; required)")
+    p.add_argument("--source", choices=SOURCES, default="demo", help="origin of the episodes (default: 'demo')")
+    p.add_argument("--only-success", action="store_true", help="keep only successful episodes (default: keep all)")
+    p.add_argument("--no-progress", action="store_true", help="no progress counter on stderr (default: a counter when stderr is a terminal)")
     a = p.parse_args()
     args = cli.check_args(Args(a.inputs, a.out, a.source, a.only_success,
                                progress=sys.stderr.isatty() and not a.no_progress))

@@ -1,4 +1,4 @@
-"""openpi backend of tools/serve_policy.py: forwards observations to an openpi policy server.
+r"""openpi backend of tools/serve_policy.py: forwards observations to an openpi policy server.
 
     .venv/bin/python tools/serve_policy.py --backend openpi --host gpu-box --port 8000 \
         [--openpi-map droid] &                      # built-in maps: libero (default), droid; or a JSON file

@@ -16,7 +16,7 @@ init and collect = the SteerGen policy, demos:1,steergen:3 + SRBC at 15; the smo
 with the scripted expert instead, --srbc-policy) · eval/cmi · cast (CAST-style: the selected bridges
 cut to their first --snippet-frames frames, fine-tuned from base on demos:1,cast:3) · eval/cmi ·
 with --sg-random 1 also a random SteerGen subset of the same size (H3) · results (results.md:
-scores ± SE, k = 0 success, CMI, curves, figures, stage wall times, Pearson r of CMI vs
+scores ± SE, single-task success (j = i, k = 0), CMI, curves, figures, stage wall times, Pearson r of CMI vs
 steerability with a scatter plot). Base and SRBC are evaluated with --eval-repeats rollouts per
 cell, the side checkpoints (SteerGen, CAST-style, random subset) with --side-repeats. A stage
 whose output is complete is skipped (the tools resume themselves otherwise); config.json holds the
@@ -49,6 +49,7 @@ import dataset  # noqa: E402
 import evaluate  # noqa: E402
 import lcmlog  # noqa: E402
 import log_to_dataset  # noqa: E402
+import seeds  # noqa: E402
 import srbc  # noqa: E402
 import steer_scores  # noqa: E402
 import steergen  # noqa: E402
@@ -159,8 +160,9 @@ class Args:
 
 
 def extra_demo_sets(spec: str) -> list[tuple[str, int, int, int]]:
-    """'task:count:seed_base:expert_seed,...' -> tuples. Layout seeds are seed_base + 1000 t + i
-    (collect_demos), so a seed_base >= per_task keeps them apart from the main set's."""
+    """'task:count:seed_base:expert_seed,...' -> tuples. Layout seeds are seeds.demo: seed_base + 1000 t + i
+    (collect_demos; the demo namespace, never an evaluation's), so a seed_base >= per_task keeps them
+    apart from the main set's."""
     sets = []
     for item in filter(None, "" if spec == "none" else spec.split(",")):
         parts = item.split(":")
@@ -168,8 +170,10 @@ def extra_demo_sets(spec: str) -> list[tuple[str, int, int, int]]:
             task, n, seed_base, expert_seed = parts[0], *map(int, parts[1:])
         except ValueError:
             raise UserError(f"--extra-demos {item!r}: task:count:seed_base:expert_seed") from None
-        if task not in waypoints.TASKS or n < 1:
-            raise UserError(f"--extra-demos {item!r}: unknown task or count < 1")
+        if task not in waypoints.TASKS or not 1 <= n <= seeds.MAX_DEMOS_PER_TASK:
+            raise UserError(f"--extra-demos {item!r}: unknown task or count not in [1, {seeds.MAX_DEMOS_PER_TASK}]")
+        if not 0 <= seed_base <= seeds.MAX_SEED_BASE:
+            raise UserError(f"--extra-demos {item!r}: seed_base not in [0, {seeds.MAX_SEED_BASE}] (tools/seeds.py)")
         sets.append((task, n, seed_base, expert_seed))
     return sets
 
@@ -282,7 +286,7 @@ class Loop:
             pol = srbc.start_policy(srbc.Args(lcm_url=url), str(ckpt), d / "policy.log")
             try:
                 evaluate.main(evaluate.Args(out=str(d), quick=bool(c["eval_quick"]), sources=c["eval_sources"],
-                                            targets=c["eval_targets"], steps=c["eval_steps"],
+                                            targets=c["eval_targets"], switch_steps=c["eval_steps"],
                                             repeats=c["eval_repeats"] if label in FULL_REPEAT_LABELS else
                                             c["side_repeats"], step_limit=c["step_limit"], lcm_url=url,
                                             sims=self.args.sim_id, discover_s=1.0, give_up_s=300))
@@ -345,20 +349,20 @@ def report(loop: Loop, labels: list[str], link) -> str:
     rows = []
     for lb in labels:
         s = json.loads((loop.out / f"eval_{lb}" / "summary.json").read_text())
-        k0 = [v["0"] for t in s["per_task"].values() for v in t["success_rate"].values() if v.get("0") is not None]
         c = json.loads((loop.out / f"cmi_{lb}" / "cmi_summary.json").read_text())["overall"]["cmi_normalized"]
-        rows.append({"label": lb, "name": ROWS[lb], "s": s, "k0": float(np.mean(k0)) if k0 else None, "cmi": c})
+        # single-task success: the diagonal j == i at k = 0 (steer_scores.summarize), per task and its mean
+        rows.append({"label": lb, "name": ROWS[lb], "s": s, "single": s.get("single_task_success"), "cmi": c})
     figures(rows, loop.out)
     r = pearson([x["cmi"] for x in rows], [x["s"]["steerability_score"] for x in rows])
     st, cfg = loop.stages, loop.c
     lines = [f"# ReSteer loop results ({cfg['preset']} preset)", "", "Reproduce (inside the netns wrapper, "
              "see the Makefile):", "", "```", command(loop.args), "```", "",
-             "| checkpoint | steerability (j != i) | incl. j = i | single-task (k = 0 cells) | CMI (mean normalized) "
+             "| checkpoint | steerability (j != i) | incl. j = i | single-task (j = i, k = 0) | CMI (mean normalized) "
              "| rollouts |", "|---|---|---|---|---|---|"]
     for x in rows:
         s = x["s"]
         lines.append(f"| {x['name']} | {f(s['steerability_score'])} ± {f(s['steerability_score_se'])} | "
-                     f"{f(s['score_incl_same_task'])} ± {f(s['score_incl_same_task_se'])} | {f(x['k0'])} | "
+                     f"{f(s['score_incl_same_task'])} ± {f(s['score_incl_same_task_se'])} | {f(x['single'])} | "
                      f"{f(x['cmi'])} | {s['num_rollouts']} |")
     if not cfg["eval_quick"] and cfg["side_repeats"] != cfg["eval_repeats"]:
         full = " and ".join(ROWS[x] for x in FULL_REPEAT_LABELS)

@@ -15,6 +15,9 @@ stderr line and an ERROR event, and the process keeps serving everyone else; so 
 undecodable messages (truncated, wrong type, a damaged nested physics_state_t) and a
 handler that fails on a message (simbus.Bus: counted, warnings rate-limited per channel).
 The exit line (--run-s, SIGTERM, ^C) gives the counts.
+It announces itself on RESTEER_POLICY_INFO (policy_info_t, at start and 1 Hz): backend, checkpoint,
+sha256 of its weights (cli.weights_sha256), noise scale, n_execute, seed, answer mode and code commit,
+so an evaluation records which policy answered and refuses to mix two (docs/evaluation.md "Provenance").
 A backend that needs cameras (openpi, docs/openpi.md) gets the frames of the
 observation's own episode and step (RESTEER_IMAGE_<CAMERA>): an observation waits
 up to --camera-timeout-s for them. An unreachable or dropped openpi server keeps
@@ -38,11 +41,11 @@ import cli
 from cli import UserError
 from openpi_backend import Unavailable, load_map
 from auth import open_bus
-from simbus import (ACTION, EVENT, IMAGE_PREFIX, OBS, SAMPLE_REPLY, SAMPLE_REQUEST, Bus, answers, decode,
-                    now_us, peek_observation)
+from simbus import (ACTION, EVENT, IMAGE_PREFIX, OBS, POLICY_INFO, SAMPLE_REPLY, SAMPLE_REQUEST, Bus, answers,
+                    decode, now_us, peek_observation)
 
 from resteer import (action_chunk_t, action_sample_reply_t, action_sample_request_t, event_t,
-                     image_t, observation_t)
+                     image_t, observation_t, policy_info_t)
 
 
 @dataclass
@@ -84,6 +87,21 @@ class Args:
 
 
 BATCH_ROWS = 8  # inference batch shape, fixed
+INFO_PERIOD_S = 1.0  # policy_info_t heartbeat period
+
+
+def policy_info(args: Args) -> policy_info_t:
+    """Our announcement (RESTEER_POLICY_INFO), once the backend is up (args.n_execute resolved)."""
+    m = policy_info_t()
+    m.utime, m.policy_id, m.backend = now_us(), args.policy_id, args.backend
+    if args.backend == "local":
+        m.checkpoint = cli.checkpoint("--checkpoint", args.checkpoint)   # a run directory means its policy/
+        m.weights_sha256 = cli.weights_sha256(args.checkpoint)
+    else:
+        m.checkpoint, m.weights_sha256 = f"openpi://{args.host}:{args.port}", ""
+    m.noise_scale, m.n_execute, m.seed = float(args.noise_scale), int(args.n_execute), int(args.seed)
+    m.answer, m.code_commit = args.answer, cli.code_commit()
+    return m
 
 
 def row_seed(seed: int, o) -> int:
@@ -327,19 +345,26 @@ def main(args: Args) -> int:
         raise UserError(f"--n-execute must be >= 0 (0 = the backend's), got {args.n_execute}")
     args = replace(args, n_execute=args.n_execute or getattr(backend, "n_execute", 5))
     srv = Server(args, bus, backend)
+    info = policy_info(args)
     bus.on_warning = srv.on_bus_warning   # undecodable messages, failed handlers: an ERROR event each (rate-limited)
     bus.subscribe_raw(OBS, srv.on_obs_raw, 10000)   # with --auth-key: verified, then the inner bytes
     bus.subscribe(SAMPLE_REQUEST, action_sample_request_t, srv.on_sample_request, queue_capacity=100)
     for cam in getattr(backend, "cameras", ()):
         bus.subscribe(IMAGE_PREFIX + cam.upper(), image_t, srv.on_image, queue_capacity=1000)
-    print(f"{args.policy_id}: serving {args.backend} policy ({asdict(args)})"
+    print(f"{args.policy_id}: serving {args.backend} policy ({asdict(args)}; {info.checkpoint}"
+          + (f", weights sha256 {info.weights_sha256}" if info.weights_sha256 else "") + f", code {info.code_commit or '-'})"
           + (f"; signed messages only (key id {bus.verifier.key_id})" if args.auth_key else ""), file=sys.stderr)
     t_end = time.time() + args.run_s if args.run_s > 0 else float("inf")
     stop: list = []   # SIGTERM ends the loop like --run-s, so the summary line is printed
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
+    t_info = 0.0
     try:
         while time.time() < t_end and not stop:
+            if time.monotonic() - t_info >= INFO_PERIOD_S:   # at start, then 1 Hz
+                t_info = time.monotonic()
+                info.utime = now_us()
+                bus.publish(POLICY_INFO, info)
             if bus.handle(0.05):
                 while bus.handle(0.0):  # drain what arrived together, then infer one batch
                     pass

@@ -27,7 +27,7 @@ import numpy as np
 from cli import UserError
 
 from resteer import (action_chunk_t, event_t, image_t, instruction_t, observation_t,
-                     physics_state_t, sim_command_t, sim_info_t)
+                     physics_state_t, policy_info_t, sim_command_t, sim_info_t)
 
 # channel -> type (docs/messages.md); logs store no types, this table is the contract
 OBS = "RESTEER_OBS"
@@ -39,8 +39,9 @@ EVENT = "RESTEER_EVENT"
 SAMPLE_REQUEST = "RESTEER_SAMPLE_REQUEST"
 SAMPLE_REPLY = "RESTEER_SAMPLE_REPLY"
 IMAGE_PREFIX = "RESTEER_IMAGE_"
+POLICY_INFO = "RESTEER_POLICY_INFO"
 CHANNEL_TYPES = {OBS: observation_t, ACTION: action_chunk_t, INSTRUCTION: instruction_t,
-                 SIM_CMD: sim_command_t, SIM_INFO: sim_info_t, EVENT: event_t}
+                 SIM_CMD: sim_command_t, SIM_INFO: sim_info_t, EVENT: event_t, POLICY_INFO: policy_info_t}
 
 
 def channel_type(channel: str):

@@ -14,7 +14,8 @@
    --record): repeats in batches of --batch (0-9 for every configuration, then 10-19 for those
    with < --successes successes, ...) up to --attempts; keep each configuration's successes with
    the smallest repeat indices. The kept set is a pure function of the per-key outcomes, which
-   are deterministic (layout seed from the key and seed + round, policy noise per state).
+   are deterministic (layout seed from the key and seed + round in the srbc namespace of
+   tools/seeds.py, disjoint from every evaluation's; policy noise per state).
 3. Label: a kept episode's frames carry their observation's instruction, i.e. [0, k) the source
    and [k, T) the target (checked); dataset source tag `srbc`. --prefix drop keeps only [k, T):
    re-learning the policy's own [0, k) at weight 15 round after round amplifies its drift (it
@@ -54,6 +55,7 @@ import dataset  # noqa: E402
 import evaluate  # noqa: E402
 import lcmlog  # noqa: E402
 import log_to_dataset  # noqa: E402
+import seeds  # noqa: E402
 import srbc_plan as plan  # noqa: E402
 import train_bc  # noqa: E402
 from cli import UserError  # noqa: E402
@@ -145,7 +147,7 @@ class Args:
         cli.positive("--train-batch", self.train_batch)
         cli.in_range("--train-threads", self.train_threads, 1, 256)
         cli.positive("--rounds", self.rounds)
-        cli.nonneg("--seed", self.seed)
+        cli.in_range("--seed", self.seed, 0, seeds.MAX_ROLLOUT_SEED - self.rounds + 1)   # seed + round: tools/seeds.py
         cli.positive("--step-limit", self.step_limit)
         cli.nonneg("--warmup-steps", self.warmup_steps)
         if self.sims and not all(self.sims.split(",")):
@@ -296,6 +298,7 @@ def collect(args: Args, sel: dict, rdir: Path, rnd: int, checkpoint: str) -> dic
     """Runs the round's plan to the end; returns its collect.json content."""
     cdir = rdir / "collect"
     ea = evaluate.Args(out=str(cdir), lcm_url=args.lcm_url, sims=args.sims, seed=args.seed + rnd,
+                       layout_purpose="srbc",   # tools/seeds.py: never an evaluation's (or a demo's) layout
                        step_limit=args.step_limit, warmup_steps=args.warmup_steps, discover_s=args.discover_s,
                        record=str(cdir / "logs"), record_success_only=True, give_up_s=300)   # our policy process
     configs = [(c["source"], c["target"], c["k"]) for c in sel["configs"]]
@@ -326,7 +329,8 @@ def collect(args: Args, sel: dict, rdir: Path, rnd: int, checkpoint: str) -> dic
     keep = plan.kept(configs, planned, done, args.successes, args.max_episodes)
     tried = {c: sum(1 for k in planned if k[:3] == c) for c in configs}
     return {"format": "resteer-srbc-collect", "format_version": FORMAT_VERSION, "round": rnd,
-            "checkpoint": checkpoint, "layout_seed_base": args.seed + rnd, "rollouts": len(planned),
+            "checkpoint": checkpoint, "layout_purpose": "srbc", "layout_seed_base": args.seed + rnd,
+            "rollouts": len(planned),
             "successes": sum(bool(done[k]) for k in planned), "kept": len(keep),
             "per_config": [{"config": list(c), "rollouts": tried[c], "successes": sum(bool(done[k]) for k in planned
                                                                                     if k[:3] == c),

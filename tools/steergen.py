@@ -1,4 +1,4 @@
-"""SteerGen: stage-aware bridges from states of task A to matched states of task B, run in the sim.
+r"""SteerGen: stage-aware bridges from states of task A to matched states of task B, run in the sim.
 
     .venv/bin/python tools/steergen.py --demos data/demos.rsd.zst --out data/steergen          # step-matched
     .venv/bin/python tools/steergen.py --demos data/demos.rsd.zst --mode stage_matched --follow-target \
@@ -340,6 +340,7 @@ def main(args: Args) -> int:
     done = manifest["bridges"]
     todo = [(i, b) for i, b in enumerate(bridges) if b["id"] not in done]
     t0, n_new, dirty, flushed = time.time(), [0], [False], [time.time()]
+    prog = cli.Progress()
 
     def save(complete: bool) -> None:
         ids = {b["id"] for b in bridges}
@@ -369,8 +370,7 @@ def main(args: Args) -> int:
             save(False)
             flushed[0], dirty[0] = time.time(), False
         rate = n_new[0] / max(time.time() - t0, 1e-9)
-        print(f"\rsteergen: {len(bridges) - len(todo) + n_new[0]}/{len(bridges)} bridges, {rate:.1f}/s",
-              end="", file=sys.stderr)
+        prog(f"steergen: {len(bridges) - len(todo) + n_new[0]}/{len(bridges)} bridges, {rate:.1f}/s")
 
     print(f"steergen: {len(bridges)} bridges planned, {len(todo)} to run", file=sys.stderr)
     if todo:
@@ -385,7 +385,7 @@ def main(args: Args) -> int:
             if proc:
                 proc.terminate()
                 proc.wait()
-            print(file=sys.stderr)
+            prog.done()
             out.mkdir(parents=True, exist_ok=True)
             save(False)
     complete = all(b["id"] in done for b in bridges)

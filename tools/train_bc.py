@@ -1,4 +1,4 @@
-"""Behaviour cloning of the flow-matching chunk policy (policy/model.py) on dataset files.
+r"""Behaviour cloning of the flow-matching chunk policy (policy/model.py) on dataset files.
 
     .venv/bin/python tools/train_bc.py --data data/demos.rsd.zst --out ckpt/base
     .venv/bin/python tools/train_bc.py --data data/demos.rsd.zst:1,runs/steergen.rsd.zst:3 \
@@ -329,6 +329,7 @@ def main(a: Args) -> int:
         old_handler = signal.signal(signal.SIGINT, lambda *_: stop.__setitem__(0, True))
     end = min(a.steps, a.stop_at) if a.stop_at > 0 else a.steps
     t0, s0, last_print = time.time(), step, 0.0
+    prog = cli.Progress()
     hz = cfg0.horizon * cfg0.action_dim
     try:
         while step < end and not stop[0]:
@@ -357,9 +358,8 @@ def main(a: Args) -> int:
             if a.progress and (now - last_print > 0.5 or step == end):
                 last_print, rate = now, (step - s0) / max(now - t0, 1e-9)
                 bar = "#" * int(30 * step / a.steps)
-                print(f"\r[{bar:<30}] {step}/{a.steps} loss {np.mean(losses[-50:]):.4f} "
-                      f"{rate:.1f} steps/s eta {(end - step) / max(rate, 1e-9):.0f}s",
-                      end="", file=sys.stderr, flush=True)
+                prog(f"[{bar:<30}] {step}/{a.steps} loss {np.mean(losses[-50:]):.4f} "
+                     f"{rate:.1f} steps/s eta {(end - step) / max(rate, 1e-9):.0f}s")
             if step % a.ckpt_every == 0 or step == end or stop[0]:
                 save_state(a.out, step, a, pol, ema, opt, rng, losses,
                            wall + time.time() - t0, infos, init_info)
@@ -367,7 +367,7 @@ def main(a: Args) -> int:
         if old_handler is not None:
             signal.signal(signal.SIGINT, old_handler)
         if a.progress:
-            print(file=sys.stderr)
+            prog.done()
     if stop[0]:
         raise KeyboardInterrupt
     wall += time.time() - t0

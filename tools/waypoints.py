@@ -1,4 +1,4 @@
-"""Scripted closed-loop waypoint experts for the libero_goal scene (sim/scenes/libero_goal.xml).
+r"""Scripted closed-loop waypoint experts for the libero_goal scene (sim/scenes/libero_goal.xml).
 
 Pure python + numpy (no mujoco import).  Usage:
 
@@ -461,7 +461,29 @@ def build(task, rng=None):
     return phases
 
 
+def disengage_phases(obs, gripper_command):
+    """Before a new script starts mid-episode (a switch): let go of what the fingers hold and back off
+    upward, keeping the hand's orientation.  Without it the next script starts from wherever the last
+    one was: its first phase closes the gripper (drawer, stove, push scripts), re-grasping e.g. a bowl
+    just set on the plate and carrying it along into the knob, or it moves straight off with the fingers
+    still hooked behind a drawer handle.  holding = closed command on something (pads > 5 mm apart)."""
+    holding = gripper_command > 0 and obs["gripper_opening_m"] > 0.005
+    grip = OPEN if holding or gripper_command <= 0 else CLOSE
+    def rot(o, s):
+        return anchored(s, "R", lambda: quat2mat(o["eef_quat"]))
+    def up(o, s):
+        p = anchored(s, "p", lambda: o["eef_pos"].copy())
+        return np.array([p[0], p[1], max(p[2] + 0.03, TABLE_Z + 0.2)])
+    phases = [Phase(lambda o, s: (anchored(s, "p", lambda: o["eef_pos"].copy()), rot(o, s), OPEN), steps=8)] \
+        if holding else []
+    return phases + [Phase(lambda o, s: (up(o, s), rot(o, s), grip), tol=0.015, max_steps=30)]
+
+
 def action(task_name, obs_dict, state_dict):
+    """state_dict["switched"] = the gripper command (-1..1) when the script starts after a mid-episode
+    switch: the script then first disengages (disengage_phases)."""
     if "phases" not in state_dict:
         state_dict["phases"] = build(task_name, state_dict.get("rng"))
+        if "switched" in state_dict:
+            state_dict["phases"] = disengage_phases(obs_dict, state_dict["switched"]) + state_dict["phases"]
     return run_phases(state_dict["phases"], obs_dict, state_dict)

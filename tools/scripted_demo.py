@@ -1,7 +1,7 @@
 """Demo: a scripted pick-and-place through the real sim daemon; prints the predicates.
 
     make demo
-    .venv/bin/python tools/demo.py --task put_bowl_on_plate --seed 3 --out runs/demo > predicates.tsv
+    .venv/bin/python tools/scripted_demo.py --task put_bowl_on_plate --seed 3 --out runs/demo > predicates.tsv
 
 Starts build/resteer-sim on a private udpm port (or uses --lcm-url with a running
 daemon given by --sim-id), drives it only through action chunks on the bus with a

@@ -1,0 +1,174 @@
+"""The index of reported results (docs/results/index.json): check it, add to it, write the table.
+
+    .venv/bin/python tools/results_index.py check                      # every entry's files and sha256
+    .venv/bin/python tools/results_index.py table                      # the headline table (markdown, stdout)
+    .venv/bin/python tools/results_index.py table --write docs/results.md   # between its index markers
+    .venv/bin/python tools/results_index.py add runs/demo/base --label base --method "BC on scripted demos"
+
+Every number in README.md and docs/results.md comes from one entry: label, method, oracle (true
+when a scripted expert or simulator state helped make the training data, with the reason),
+checkpoint and its weights' sha256, protocol, evaluation seed and layout purpose, the summary and
+the rollouts (zstd JSON lines), all committed. `add DIR` copies DIR/summary.json and
+DIR/rollouts.jsonl (compressed) under docs/results/<protocol>/<label>/ and records the entry from
+the summary's provenance; `check` fails (exit 1) if a file is missing, a summary's policy sha256
+differs from the entry's or from the checkpoint's weights, the rollouts do not give the summary's
+count, or two entries of one checkpoint, protocol and seed disagree.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+import zstandard
+
+import cli
+from cli import UserError
+
+ROOT = Path(__file__).resolve().parents[1]
+INDEX = ROOT / "docs" / "results" / "index.json"
+FORMAT, FORMAT_VERSION = "resteer-results-index", 1
+BEGIN, END = "<!-- results-index:begin -->", "<!-- results-index:end -->"
+
+
+def load(path: Path = INDEX) -> dict:
+    if not path.exists():
+        return {"format": FORMAT, "format_version": FORMAT_VERSION, "results": []}
+    d = json.loads(path.read_text())
+    if d.get("format") != FORMAT:
+        raise UserError(f"{path}: not a results index")
+    return d
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".")
+    with os.fdopen(fd, "wb") as f:
+        f.write(data)
+    os.replace(tmp, path)
+
+
+def read_rollouts(path: Path) -> list[dict]:
+    text = zstandard.ZstdDecompressor().decompress(path.read_bytes(), max_output_size=1 << 31).decode()
+    return [json.loads(line) for line in text.splitlines() if line.strip()]
+
+
+def add(args) -> int:
+    src = Path(args.dir)
+    summary = json.loads((src / "summary.json").read_text())
+    prov = summary.get("provenance") or {}
+    policy = prov.get("policy")
+    if not policy or not policy.get("weights_sha256"):
+        raise UserError(f"{src}/summary.json names no policy checkpoint: cannot be indexed")
+    protocol = prov.get("protocol", "custom")
+    dest = ROOT / "docs" / "results" / protocol / args.label
+    rollouts = (src / "rollouts.jsonl").read_bytes()
+    write_atomic(dest / "summary.json", (src / "summary.json").read_bytes())
+    write_atomic(dest / "rollouts.jsonl.zst", zstandard.ZstdCompressor(level=19).compress(rollouts))
+    for png in sorted(src.glob("*.png")):
+        write_atomic(dest / png.name, png.read_bytes())
+    import steer_scores
+    oracle = steer_scores.oracle_of(policy["checkpoint"]) if args.oracle is None else args.oracle
+    entry = {
+        "label": args.label, "method": args.method, "oracle": bool(oracle), "oracle_reason": oracle or "",
+        "checkpoint": policy["checkpoint"], "weights_sha256": policy["weights_sha256"],
+        "backend": policy.get("backend"), "noise_scale": policy.get("noise_scale"),
+        "protocol": protocol, "eval_seed": prov.get("seed"),
+        "layout_purpose": summary.get("config", {}).get("layout_purpose", "eval"),
+        "code_commit": policy.get("code_commit"),
+        "summary": str((dest / "summary.json").relative_to(ROOT)),
+        "rollouts": str((dest / "rollouts.jsonl.zst").relative_to(ROOT)),
+        "steerability": summary["steerability_score"], "steerability_se": summary["steerability_score_se"],
+        "single_task": summary["single_task_success"], "num_rollouts": summary["num_rollouts"],
+    }
+    index = load()
+    index["results"] = [e for e in index["results"] if (e["label"], e["protocol"]) != (args.label, protocol)]
+    index["results"].append(entry)
+    write_atomic(INDEX, (json.dumps(index, indent=1) + "\n").encode())
+    print(f"indexed {args.label} ({protocol}): {entry['summary']}", file=sys.stderr)
+    return 0
+
+
+def check(args) -> int:
+    index, problems, seen = load(), [], {}
+    for e in index["results"]:
+        name = f"{e['label']} ({e['protocol']})"
+        for key in ("summary", "rollouts"):
+            if not (ROOT / e[key]).exists():
+                problems.append(f"{name}: {e[key]} missing")
+        if problems:
+            continue
+        s = json.loads((ROOT / e["summary"]).read_text())
+        pol = (s.get("provenance") or {}).get("policy") or {}
+        if pol.get("weights_sha256") != e["weights_sha256"]:
+            problems.append(f"{name}: the summary's policy sha256 is not the entry's")
+        w = ROOT / e["checkpoint"]
+        if w.exists() and cli.weights_sha256(str(w)) != e["weights_sha256"]:
+            problems.append(f"{name}: {e['checkpoint']} has other weights than the ones measured")
+        if len(read_rollouts(ROOT / e["rollouts"])) != s["num_rollouts"]:
+            problems.append(f"{name}: the rollouts do not give the summary's {s['num_rollouts']}")
+        if abs(s["steerability_score"] - e["steerability"]) > 1e-12:
+            problems.append(f"{name}: steerability {e['steerability']} is not the summary's")
+        key = (e["weights_sha256"], e["protocol"], e["eval_seed"], e.get("layout_purpose"))
+        if key in seen and seen[key] != s["steerability_score"]:
+            problems.append(f"{name}: disagrees with another summary of the same checkpoint and protocol")
+        seen[key] = s["steerability_score"]
+    for p in problems:
+        print(f"error: {p}", file=sys.stderr)
+    print(f"{len(index['results'])} results, {len(problems)} problems", file=sys.stderr)
+    return 1 if problems else 0
+
+
+def table(index: dict) -> str:
+    rows = ["| result | method | checkpoint (sha256) | protocol, rollouts | steerability (j != i) | single-task (j = i, k = 0) |",
+            "|---|---|---|---|---|---|"]
+    for e in index["results"]:
+        label = e["label"] + (" [oracle]" if e["oracle"] else "")
+        rows.append(f"| [{label}]({Path(e['summary']).relative_to('docs').as_posix()}) | {e['method']} | "
+                    f"`{e['checkpoint']}` ({e['weights_sha256'][:12]}) | {e['protocol']}, {e['num_rollouts']:,} | "
+                    f"{e['steerability']:.3f} ± {e['steerability_se']:.3f} | {e['single_task']:.2f} |")
+    import steer_scores
+    _, notes = steer_scores.oracle_labels([e["label"] for e in index["results"]],
+                                          [e["oracle_reason"] if e["oracle"] else "" for e in index["results"]])
+    rows += [""] + notes
+    return "\n".join(rows).rstrip() + "\n"
+
+
+def show_table(args) -> int:
+    text = table(load())
+    if not args.write:
+        sys.stdout.write(text)
+        return 0
+    path = Path(args.write)
+    doc = path.read_text()
+    if BEGIN not in doc or END not in doc:
+        raise UserError(f"{path}: no {BEGIN} ... {END} block to write the table into")
+    head, rest = doc.split(BEGIN, 1)
+    write_atomic(path, (head + BEGIN + "\n" + text + END + rest.split(END, 1)[1]).encode())
+    return 0
+
+
+def main(argv=None) -> int:
+    p = cli.ArgParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="cmd", required=True)
+    a = sub.add_parser("add", help="index an evaluation output directory")
+    a.add_argument("dir", help="an evaluate.py --out directory (summary.json, rollouts.jsonl)")
+    a.add_argument("--label", required=True, help="the result's name in tables")
+    a.add_argument("--method", required=True, help="how the checkpoint was made, in a few words")
+    a.add_argument("--oracle", default=None, help="oracle reason (default: read from the checkpoint)")
+    sub.add_parser("check", help="verify every entry (exit 1 on a problem)")
+    t = sub.add_parser("table", help="the headline table")
+    t.add_argument("--write", default="", help="a markdown file to write it into (default: stdout)")
+    args = p.parse_args(argv)
+    try:
+        return {"add": add, "check": check, "table": show_table}[args.cmd](args)
+    except UserError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
