@@ -42,6 +42,7 @@ class Args:
     labels: str = "base,ReSteer"   # one label per checkpoint (output sub-directories, table columns)
     out: str = "runs/demo"         # output directory
     quick: bool = True             # quick grid (else the full protocol, ~20,000 rollouts per checkpoint)
+    single_task: int = 0           # instead of a grid: this many plain rollouts (k = 0) per task
     noise_scale: float = -1.0      # policy sampling noise scale (-1: serve_policy.py's default)
     envs: int = 16                 # envs of the private sim daemon
     threads: int = 2               # physics threads of the private sim daemon
@@ -63,6 +64,7 @@ class Args:
             cli.nonneg("--noise-scale", self.noise_scale)
         cli.in_range("--envs", self.envs, 1, 4096)
         cli.in_range("--threads", self.threads, 1, 256)
+        cli.in_range("--single-task", self.single_task, 0, 100)
         cli.in_range("--seed", self.seed, 0, seeds.MAX_ROLLOUT_SEED)   # evaluate's layout namespace
         cli.task_list("--sources", self.sources)
         cli.task_list("--targets", self.targets)
@@ -111,7 +113,8 @@ def main(args: Args) -> int:
                 wait_policy(pol, log)
                 print(f"compare: evaluating {label} ({ckpt})", file=sys.stderr)
                 with contextlib.redirect_stdout(sys.stderr):   # stdout: only the comparison
-                    evaluate.main(evaluate.Args(out=str(d), quick=args.quick, lcm_url=url, seed=args.seed,
+                    evaluate.main(evaluate.Args(out=str(d), quick=args.quick and not args.single_task,
+                                                single_task=args.single_task, lcm_url=url, seed=args.seed,
                                                 sims="demo" if sim else "", sources=args.sources,
                                                 targets=args.targets, give_up_s=300))   # our own sim and policy: a dead one is an error
             finally:
