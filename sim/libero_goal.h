@@ -141,7 +141,7 @@ inline Scene libero_goal(const mjModel* m) {
   s.objects = {"bowl", "plate", "cream_cheese", "wine_bottle"};
   s.fixtures = {"cabinet", "stove", "wine_rack"};
   s.fixture_joints = {"drawer_top_joint", "drawer_middle_joint", "drawer_bottom_joint", "stove_knob_joint"};
-  // layout boxes are 0.02 m x 0.02 m in LIBERO-Goal (DESIGN.md); nominal xy = box centre
+  // layout boxes are 0.02 m x 0.02 m in LIBERO-Goal; nominal xy = box centre
   for (const char* b : {"plate", "bowl", "wine_bottle", "cream_cheese", "cabinet", "stove", "wine_rack"})
     s.placements.push_back({b, 0.01, 0.01});
 

@@ -17,7 +17,7 @@ cmi, cmi_normalized, ...}; entropies in nats. docs/cmi.md has the formulas and t
   The kernels of instruction l's samples are h * (spread_l / mean spread) wide (the same kernels
   in every term); `loo_fixed` is the same with literally one width (biased low when
   instructions change the spread, not the mean).
-- `paper`: the reference formula of DESIGN.md in float32 (biased; offered for parity).
+- `paper`: the paper's reference formula in float32 (biased; offered for parity).
 """
 from __future__ import annotations
 
@@ -149,7 +149,7 @@ def loo_shared(samples, bandwidth: float | None = None, adapt: float = 1.0) -> d
 
 # ---------------------------------------------------------------------------- paper
 def paper_entropy(x: np.ndarray) -> np.float32:
-    """DESIGN.md's KDE entropy of one (M, d) set, float32: own h, self term included, no 1/h^d."""
+    """The paper's KDE entropy of one (M, d) set, float32: own h, self term included, no 1/h^d."""
     x = np.asarray(x, np.float32)
     m, d = x.shape
     h = np.float32(np.mean(np.std(x, axis=0, ddof=1))) * np.float32(m ** (-1.0 / (d + 4)))
@@ -159,7 +159,7 @@ def paper_entropy(x: np.ndarray) -> np.float32:
 
 
 def paper(samples) -> dict:
-    """The paper's estimator (DESIGN.md): H(pooled) - mean_l H(l), each with its own bandwidth."""
+    """The paper's estimator: H(pooled) - mean_l H(l), each with its own bandwidth."""
     x = _check(samples).astype(np.float32)
     n_l = x.shape[0]
     h_pooled = paper_entropy(x.reshape(-1, x.shape[2]))

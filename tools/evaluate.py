@@ -4,7 +4,7 @@
     .venv/bin/python tools/serve_policy.py --checkpoint ckpt/base &
     .venv/bin/python tools/evaluate.py --quick --out results/base   # markdown table on stdout
 
-The protocol (DESIGN.md): a fresh layout seeded from (source, target, k, repeat) in the
+The protocol (the paper's, docs/evaluation.md): a fresh layout seeded from (source, target, k, repeat) in the
 --layout-purpose namespace of tools/seeds.py (eval: disjoint from every training layout), 10
 zero-action warm-up steps, up to 300 policy steps; at step k the instruction becomes
 task j's and the sim drops its action queue; success = j's predicate holds at a step

@@ -15,7 +15,7 @@ import math
 
 import numpy as np
 
-# DROID's reset pose (DESIGN.md)
+# DROID's reset pose
 RESET_JOINTS_RAD = np.array([0, -math.pi / 5, 0, -4 * math.pi / 5, 0, 3 * math.pi / 5, 0])
 # modified DH (a_{i-1} m, d_i m, alpha_{i-1} rad), joints 1-7 then the flange
 PANDA_DH = [(0, 0.333, 0), (0, 0, -math.pi / 2), (0, 0.316, math.pi / 2), (0.0825, 0, math.pi / 2),

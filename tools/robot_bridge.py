@@ -48,7 +48,7 @@ CONTROL_HZ = 15                   # DROID's control rate
 JOINT_DELTA_PER_STEP_RAD = 0.2    # action 1.0 = 0.2 rad per step (DROID's max_joint_delta)
 ACTION_DIM = 8                    # 7 joint velocities + gripper position
 JOINT_MARGIN_RAD = 0.05           # refuse motion within this of a joint limit (further outward)
-# the paper's four real-world tasks (DESIGN.md, droid_kitchen)
+# the paper's four real-world tasks (droid_kitchen)
 DEFAULT_TASKS = ["close the oven", "put the tea bag in the drawer", "put the white bowl on the shelf",
                  "put the white bowl in the sink"]
 
