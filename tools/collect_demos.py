@@ -98,7 +98,8 @@ def main(args: Args) -> int:
     manifest = load_manifest(out / "manifest.json", config)
     task_ids = {n: i for i, n in enumerate(all_tasks)}
     jobs = [(n, seeds.demo(args.seed_base, task_ids[n], k)) for n in names for k in range(args.per_task)]
-    todo = [j for j in jobs if str(j[1]) not in manifest["episodes"]]
+    # done = in the manifest and its log is here (a manifest copied without all its logs is redone)
+    todo = [j for j in jobs if str(j[1]) not in manifest["episodes"] or not (out / j[0] / f"{j[1]:06d}.lcmlog.zst").exists()]
     proc = None
     url = args.lcm_url
     if not url:

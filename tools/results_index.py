@@ -56,6 +56,11 @@ def read_rollouts(path: Path) -> list[dict]:
     return [json.loads(line) for line in text.splitlines() if line.strip()]
 
 
+def finite(x):
+    """x, or None for NaN (a single-task run has no j != i cells; JSON has no NaN)."""
+    return None if x is None or x != x else x
+
+
 def add(args) -> int:
     src = Path(args.dir)
     summary = json.loads((src / "summary.json").read_text())
@@ -81,7 +86,7 @@ def add(args) -> int:
         "code_commit": policy.get("code_commit"),
         "summary": str((dest / "summary.json").relative_to(ROOT)),
         "rollouts": str((dest / "rollouts.jsonl.zst").relative_to(ROOT)),
-        "steerability": summary["steerability_score"], "steerability_se": summary["steerability_score_se"],
+        "steerability": finite(summary["steerability_score"]), "steerability_se": finite(summary["steerability_score_se"]),
         "single_task": summary["single_task_success"], "num_rollouts": summary["num_rollouts"],
     }
     index = load()
@@ -110,7 +115,7 @@ def check(args) -> int:
             problems.append(f"{name}: {e['checkpoint']} has other weights than the ones measured")
         if len(read_rollouts(ROOT / e["rollouts"])) != s["num_rollouts"]:
             problems.append(f"{name}: the rollouts do not give the summary's {s['num_rollouts']}")
-        if abs(s["steerability_score"] - e["steerability"]) > 1e-12:
+        if finite(s["steerability_score"]) != e["steerability"]:
             problems.append(f"{name}: steerability {e['steerability']} is not the summary's")
         key = (e["weights_sha256"], e["protocol"], e["eval_seed"], e.get("layout_purpose"))
         if key in seen and seen[key] != s["steerability_score"]:
@@ -129,7 +134,8 @@ def table(index: dict) -> str:
         label = e["label"] + (" [oracle]" if e["oracle"] else "")
         rows.append(f"| [{label}]({Path(e['summary']).relative_to('docs').as_posix()}) | {e['method']} | "
                     f"`{e['checkpoint']}` ({e['weights_sha256'][:12]}) | {e['protocol']}, {e['num_rollouts']:,} | "
-                    f"{e['steerability']:.3f} ± {e['steerability_se']:.3f} | {e['single_task']:.2f} |")
+                    + (f"{e['steerability']:.3f} ± {e['steerability_se']:.3f}" if e["steerability"] is not None else "—")
+                    + f" | {e['single_task']:.2f} |")
     import steer_scores
     _, notes = steer_scores.oracle_labels([e["label"] for e in index["results"]],
                                           [e["oracle_reason"] if e["oracle"] else "" for e in index["results"]])

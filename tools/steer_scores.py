@@ -230,9 +230,11 @@ def plot_curves(entries: list[tuple[str, dict, dict | None]], path: str, title: 
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, title="policy (steerability, j != i)", title_fontsize=8)
     ax.set_title(title or "Steerability by switch step (mean over source/target pairs, ± SE band)", fontsize=9)
-    if footnote:
+    if footnote:   # wrapped to the figure's width, the plot shrunk to make room
+        import textwrap
+        footnote = "\n".join(textwrap.fill(line, 115, subsequent_indent="    ") for line in footnote.splitlines())
         fig.text(0.01, 0.01, footnote, fontsize=7, ha="left", va="bottom")
-    fig.tight_layout(rect=(0, 0.05 if footnote else 0, 1, 1))
+    fig.tight_layout(rect=(0, 0.025 * (footnote.count("\n") + 1) + 0.01 if footnote else 0, 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
@@ -311,7 +313,8 @@ def _dataset_meta(path: str) -> dict | None:
 
 def checkpoint_of(summary: dict) -> str:
     """The checkpoint an evaluation summary names (its provenance or config), or ""."""
-    for where in (summary.get("provenance"), summary.get("policy"), summary.get("config")):
+    for where in ((summary.get("provenance") or {}).get("policy"), summary.get("provenance"), summary.get("policy"),
+                  summary.get("config")):
         if isinstance(where, dict):
             for key in ("checkpoint", "checkpoint_dir", "policy_checkpoint"):
                 v = where.get(key)
