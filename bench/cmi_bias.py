@@ -12,14 +12,11 @@ these same cases.
 from __future__ import annotations
 
 import math
-import sys
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-import cmi_estimators as ce  # noqa: E402
+import cmi_estimators as ce
 
 L, D = 10, 3
 

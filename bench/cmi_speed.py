@@ -21,15 +21,14 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tools"))
-sys.path.insert(0, str(ROOT))
-import waypoints  # noqa: E402
-import cli  # noqa: E402
-import cmi  # noqa: E402
-from serve_policy import LocalBackend  # noqa: E402
+import waypoints
+import cli
+import cmi
+from serve_policy import LocalBackend
 
-from resteer import observation_t  # noqa: E402
+from resteer import observation_t
+
+ROOT = Path(__file__).resolve().parents[1]
 
 TASKS = list(waypoints.TASKS.values())  # the scene's instructions, by task index
 

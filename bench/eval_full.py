@@ -33,13 +33,13 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tools"))
-import evaluate  # noqa: E402
-import lcmlog  # noqa: E402
+import evaluate
+import lcmlog
+import procs
 
-sys.path.insert(0, str(ROOT / "bench"))
-import physics_replay  # noqa: E402
+from bench import physics_replay
+
+ROOT = Path(__file__).resolve().parents[1]
 
 SUBSTEPS = 25
 
@@ -69,11 +69,9 @@ def main(args: Args) -> dict:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     sim_log = open(out / "sim.log", "w")
-    sim = subprocess.Popen([str(ROOT / "build" / "resteer-sim"), "--lcm-url", args.url, "--sim-id", "bench",
-                            "--envs", str(args.envs), "--threads", str(args.threads)], stderr=sim_log)
-    pol = subprocess.Popen([sys.executable, str(ROOT / "tools" / "serve_policy.py"), "--lcm-url", args.url,
-                            "--checkpoint", args.checkpoint, "--threads", "1",
-                            "--gather-ms", str(args.gather_ms)], stderr=subprocess.DEVNULL)
+    sim = procs.start_sim(args.url, sim_id="bench", envs=args.envs, threads=args.threads, stderr=sim_log)
+    pol = procs.start_policy(args.url, args.checkpoint, threads=1, gather_ms=args.gather_ms,
+                             stderr=subprocess.DEVNULL)
     done_before = set()
     if (out / "rollouts.jsonl").exists():
         done_before = {json.loads(x)["seed"] for x in (out / "rollouts.jsonl").read_text().splitlines() if x}
@@ -84,13 +82,8 @@ def main(args: Args) -> dict:
                                     give_up_s=300))
         wall = time.time() - t0
     finally:
-        pol.kill()
-        sim.terminate()   # its exit line carries the physics CPU
-        try:
-            sim.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            sim.kill()
-            sim.wait()
+        procs.stop(pol, kill=True)
+        procs.stop(sim, 30)   # SIGTERM: its exit line carries the physics CPU
         sim_log.close()
     sim_err = (out / "sim.log").read_text()
     raw_after = raw_rate(args.threads, args.raw_steps)

@@ -21,16 +21,13 @@ import tempfile
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tools"))
-sys.path.insert(0, str(ROOT / "build" / "lcmgen" / "python"))
-from expert import SCRIPTS, hold_action  # noqa: E402
-from resteer import observation_t, sim_command_t  # noqa: E402
-from simbus import OBS, Bus, SimClient, obs_dict  # noqa: E402
+import procs
+from expert import SCRIPTS, hold_action
+from resteer import observation_t, sim_command_t
+from simbus import OBS, Bus, SimClient, obs_dict
 
 
 @dataclass
@@ -53,10 +50,8 @@ def main(args: Args) -> dict:
     url = f"udpm://239.255.76.67:{args.port}?ttl=0"
     err = tempfile.TemporaryFile("w+")
     sim_id = "expert-bench"
-    daemon = subprocess.Popen([str(ROOT / "build" / "resteer-sim"), "--envs", str(args.envs),
-                               "--threads", str(args.threads), "--lcm-url", url, "--sim-id", sim_id,
-                               "--scene", args.scene],
-                              stdout=subprocess.DEVNULL, stderr=err)
+    daemon = procs.start_sim(url, sim_id=sim_id, envs=args.envs, threads=args.threads, scene=args.scene,
+                             stdout=subprocess.DEVNULL, stderr=err)
     try:
         bus = Bus(url)
         sim = SimClient(bus, sim_id)
@@ -136,9 +131,7 @@ def main(args: Args) -> dict:
         sim.shutdown()
     finally:
         time.sleep(0.2)
-        if daemon.poll() is None:
-            daemon.kill()
-        daemon.wait()
+        procs.stop(daemon, kill=True)
     print(f"| task ({args.scene}) | successes/{args.seeds} | mean steps |")
     print("|---|---|---|")
     for t in args.tasks:

@@ -28,10 +28,11 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import evaluate
+import lcmlog
+import procs
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tools"))
-import evaluate  # noqa: E402
-import lcmlog  # noqa: E402
 
 SIM = ROOT / "build" / "resteer-sim"
 SCENE = "libero_goal"
@@ -71,19 +72,15 @@ def record(args: Args, out: Path) -> Path:
     grid = [(s, t, k, r) for s in range(10) for t in range(10) for k in range(0, 100, 5) for r in range(10)]
     cells = random.Random(args.seed).sample(grid, args.cells)
     (out / "cells.json").write_text(json.dumps(cells))
-    sim = subprocess.Popen([str(SIM), "--lcm-url", args.url, "--sim-id", "replay-rec", "--envs", "4",
-                            "--threads", "1"], stderr=subprocess.DEVNULL)
-    pol = subprocess.Popen([sys.executable, str(ROOT / "tools" / "serve_policy.py"), "--lcm-url", args.url,
-                            "--checkpoint", args.checkpoint, "--threads", "1"], stderr=subprocess.DEVNULL)
+    sim = procs.start_sim(args.url, sim_id="replay-rec", envs=4, threads=1, stderr=subprocess.DEVNULL)
+    pol = procs.start_policy(args.url, args.checkpoint, threads=1, stderr=subprocess.DEVNULL)
     try:
         time.sleep(3)
         evaluate.main(evaluate.Args(out=str(out / "eval"), lcm_url=args.url, cells=str(out / "cells.json"),
                                     record=str(out / "rollouts"), discover_s=1.5, give_up_s=300))
     finally:
-        pol.kill()
-        sim.kill()
-        pol.wait()
-        sim.wait()
+        procs.stop(pol, kill=True)
+        procs.stop(sim, kill=True)
     events = []
     for f in sorted((out / "rollouts").glob("*.lcmlog.zst")):
         events += [(e.utime, e.channel, e.data) for e in lcmlog.read(str(f)) if e.channel == "RESTEER_OBS"]

@@ -12,17 +12,16 @@ from __future__ import annotations
 
 import statistics
 import subprocess
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tools"))
-sys.path.insert(0, str(ROOT))
-from simbus import ACTION, OBS, Bus  # noqa: E402
+import procs
+from simbus import ACTION, OBS, Bus
 
-from resteer import action_chunk_t, observation_t  # noqa: E402
+from resteer import action_chunk_t, observation_t
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @dataclass
@@ -56,8 +55,7 @@ def main(args: Args) -> dict:
         t0 = time.perf_counter()
         m.sample(feats, tok, n=1, seed=i)
         infer.append(time.perf_counter() - t0)
-    proc = subprocess.Popen([sys.executable, str(ROOT / "tools" / "serve_policy.py"), "--lcm-url", args.url,
-                             "--checkpoint", args.checkpoint, "--threads", "1"], stderr=subprocess.DEVNULL)
+    proc = procs.start_policy(args.url, args.checkpoint, threads=1, stderr=subprocess.DEVNULL)
     try:
         bus = Bus(args.url)
         got = {}
@@ -83,8 +81,7 @@ def main(args: Args) -> dict:
             if i >= 20:  # warm-up round trips not timed
                 rtt.append(got[o.step] - t0)
     finally:
-        proc.kill()
-        proc.wait()
+        procs.stop(proc, kill=True)
     med_i, med_r = statistics.median(infer) * 1e3, statistics.median(rtt) * 1e3
     print("| measure | median ms | p90 ms |\n|---|---|---|")
     print(f"| in-process inference, batch 1 | {med_i:.2f} | {sorted(infer)[int(.9 * len(infer))] * 1e3:.2f} |")

@@ -15,17 +15,13 @@ from __future__ import annotations
 import sys
 import time
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tools"))
-sys.path.insert(0, str(ROOT))
-import waypoints  # noqa: E402
-import cli  # noqa: E402
-from policy import model as pm  # noqa: E402
+import waypoints
+import cli
+from policy import model as pm
 
 TASKS = list(waypoints.TASKS.values())  # the scene's instructions, by task index
 

@@ -24,11 +24,12 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tools"))
-from simbus import OBS, Bus, SimClient, decode, peek_observation  # noqa: E402
+import procs
+from simbus import OBS, Bus, SimClient, decode, peek_observation
 
-from resteer import observation_t, sim_command_t  # noqa: E402
+from resteer import observation_t, sim_command_t
+
+ROOT = Path(__file__).resolve().parents[1]
 
 SIM = ROOT / "build" / "resteer-sim"
 CLIENT = ROOT / "build" / "zero-client"
@@ -56,8 +57,7 @@ def raw_rate(steps: int, procs: int) -> float:
 
 
 def start_daemon(url: str, envs: int, threads: int) -> subprocess.Popen:
-    return subprocess.Popen([str(SIM), "--lcm-url", url, "--envs", str(envs), "--threads", str(threads),
-                             "--sim-id", "bench"], stderr=subprocess.DEVNULL)
+    return procs.start_sim(url, sim_id="bench", envs=envs, threads=threads, stderr=subprocess.DEVNULL)
 
 
 class CppDriver:
@@ -77,8 +77,7 @@ class CppDriver:
         return float(out.stdout.split()[0])
 
     def close(self):
-        self.proc.kill()
-        self.proc.wait()
+        procs.stop(self.proc, kill=True)
 
 
 class Driver:
@@ -142,13 +141,11 @@ class Driver:
         return rate
 
     def close(self):
-        self.proc.kill()
-        self.proc.wait()
+        procs.stop(self.proc, kill=True)
 
 
 def peak_rss_mb(url: str, envs: int) -> float:
-    proc = subprocess.Popen([str(SIM), "--lcm-url", url, "--envs", str(envs), "--sim-id", "mem"],
-                            stderr=subprocess.DEVNULL)
+    proc = procs.start_sim(url, sim_id="mem", envs=envs, stderr=subprocess.DEVNULL)
     try:
         bus = Bus(url)
         sim = SimClient(bus, "mem")
@@ -163,8 +160,7 @@ def peak_rss_mb(url: str, envs: int) -> float:
                 return int(line.split()[1]) / 1024.0
         raise RuntimeError("no VmHWM")
     finally:
-        proc.kill()
-        proc.wait()
+        procs.stop(proc, kill=True)
 
 
 def main(args: Args) -> dict:

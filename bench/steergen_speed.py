@@ -22,11 +22,10 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import steergen
+from cli import UserError
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tools"))
-sys.path.insert(0, str(ROOT / "build" / "lcmgen" / "python"))
-import steergen  # noqa: E402
-from cli import UserError  # noqa: E402
 
 FULL = 90 * 50
 

@@ -15,10 +15,15 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tools"))
-sys.path.insert(0, str(ROOT / "build" / "lcmgen" / "python"))
+# The one place that touches sys.path: `make all` writes a .pth into the venv with these same three
+# directories (Makefile: build/.pyready), so tools, bench scripts and tests import `simbus`, `resteer`,
+# `policy`, `bench.X` without inserts; these lines only let `pytest` run without that .pth.
+for _d in (ROOT, ROOT / "tools", ROOT / "build" / "lcmgen" / "python"):
+    if str(_d) not in sys.path:
+        sys.path.insert(0, str(_d))
+import procs  # noqa: E402
 import waypoints  # noqa: E402
-SIM = ROOT / "build" / "resteer-sim"
+SIM = procs.SIM
 _ports = itertools.count(7700 + (os.getpid() % 500) * 8)
 
 TASKS = list(waypoints.TASKS.values())  # the scene's instructions, by task index
@@ -41,14 +46,11 @@ def sim_daemon(url, *args, sim_id="test-sim"):
     """Run build/resteer-sim on `url`; yields a Daemon, kills it afterwards."""
     assert SIM.exists(), "build the daemon first: make"
     err = tempfile.NamedTemporaryFile("w", suffix=".stderr", delete=False)
-    proc = subprocess.Popen([str(SIM), "--lcm-url", url, "--sim-id", sim_id, *map(str, args)],
-                            stdout=subprocess.DEVNULL, stderr=err)
+    proc = procs.start_sim(url, sim_id=sim_id, extra=args, stdout=subprocess.DEVNULL, stderr=err)
     try:
         yield Daemon(proc, err.name, sim_id)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-        proc.wait()
+        procs.stop(proc, kill=True)
         err.close()
         os.unlink(err.name)
 

@@ -7,9 +7,8 @@ from contextlib import ExitStack, contextmanager
 import pytest
 from conftest import ROOT, TASKS, client, sim_daemon
 
-sys.path.insert(0, str(ROOT / "tools"))
-from cli import UserError  # noqa: E402
-from simbus import answers  # noqa: E402
+from cli import UserError
+from simbus import answers
 
 
 @contextmanager

@@ -1,17 +1,15 @@
 """resteer-sim --bench-replay: logged control steps replayed on their own states, and
 bench/physics_replay's variant table on the same log."""
 import subprocess
-import sys
 
 import numpy as np
 import pytest
-from conftest import ROOT, SIM, TASKS, bus_url, client, sim_daemon
+from conftest import SIM, TASKS, bus_url, client, sim_daemon
 from test_determinism import actions_for
 
 import lcmlog
 
-sys.path.insert(0, str(ROOT / "bench"))
-import physics_replay  # noqa: E402
+from bench import physics_replay
 
 STEPS = 30
 

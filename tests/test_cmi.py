@@ -15,15 +15,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import cmi
+from bench import cmi_bias as cb
+import cmi_estimators as ce
+import lcmlog
+from conftest import TASKS, bus_url
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tools"))
-sys.path.insert(0, str(ROOT / "bench"))
-sys.path.insert(0, str(ROOT))
-import cmi  # noqa: E402
-import cmi_bias as cb  # noqa: E402
-import cmi_estimators as ce  # noqa: E402
-import lcmlog  # noqa: E402
-from conftest import TASKS, bus_url  # noqa: E402
 
 SEEDS = (0, 1, 2)
 

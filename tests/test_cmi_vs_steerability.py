@@ -1,16 +1,15 @@
 """tools/cmi_vs_steerability.py (H2): CMI of several checkpoints on one state set vs their scores."""
 import json
 import shutil
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+import cmi_vs_steerability as h2
+from cli import UserError
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tools"))
-import cmi_vs_steerability as h2  # noqa: E402
-from cli import UserError  # noqa: E402
 
 RUNS = {"base": ("base", "base_quick_n05"), "SteerGen": ("steergen", "steergen_ft_quick_n05"),
         "ReSteer": ("resteer", "resteer_quick_n05")}

@@ -1,10 +1,8 @@
 """tools/compare_policies.py: the demo's side-by-side evaluation through real processes."""
 import json
-import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tools"))
 import compare_policies  # noqa: E402
 import pytest  # noqa: E402
 from cli import UserError  # noqa: E402

@@ -4,7 +4,6 @@ memory, and valid messages still decode. Also: the hardening covers every type, 
 fails on an unhardened decoder (so a new type or a new lcm-gen cannot slip through)."""
 import random
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -13,8 +12,7 @@ from hostile import mutations, record, sample, type_class, type_names
 ROOT = Path(__file__).resolve().parent.parent
 CHECK = ROOT / "build" / "decode-check"
 HEADERS = ROOT / "build" / "lcmgen" / "cpp" / "resteer"
-sys.path.insert(0, str(ROOT / "lcmtypes"))
-import harden_cpp  # noqa: E402
+from lcmtypes import harden_cpp  # noqa: E402
 
 
 def test_every_type_is_built_and_hardened():

@@ -11,6 +11,7 @@ import pytest
 from conftest import ROOT, bus_url, sim_daemon
 
 import evaluate
+import procs
 import steer_scores
 
 NAMES = ["a", "b", "c"]
@@ -67,9 +68,7 @@ def run_eval(url, out, **kw):
 def policy(url, *extra):
     """The bundled base policy: stateless, its noise seeded per (layout, step, instruction), so a
     restarted process continues every rollout exactly as before."""
-    return subprocess.Popen([sys.executable, str(ROOT / "tools" / "serve_policy.py"), "--lcm-url", url,
-                             "--checkpoint", str(ROOT / "ckpt" / "base" / "policy"), *extra],
-                            stderr=subprocess.DEVNULL)
+    return procs.start_policy(url, ROOT / "ckpt" / "base" / "policy", extra=extra, stderr=subprocess.DEVNULL)
 
 
 def wait_records(path, n, timeout_s=60):

@@ -4,20 +4,15 @@
 """
 import json
 import os
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tools"))
-sys.path.insert(0, str(ROOT))
-import waypoints  # noqa: E402
-import dataset  # noqa: E402
-import train_bc  # noqa: E402
-from policy import model as pm  # noqa: E402
+import waypoints
+import dataset
+import train_bc
+from policy import model as pm
 
 TASKS = list(waypoints.TASKS.values())  # the scene's instructions, by task index
 

@@ -10,6 +10,7 @@ from conftest import ROOT, bus_url, sim_daemon
 import cli
 import compare_policies
 import evaluate
+import procs
 from cli import UserError
 
 BASE, OTHER = str(ROOT / "ckpt" / "base" / "policy"), str(ROOT / "ckpt" / "resteer" / "policy")
@@ -18,16 +19,14 @@ SMALL = dict(single_task=1, targets="3", step_limit=30, discover_s=2.5)   # one 
 
 def start_policy(url, ckpt, log, policy_id="policy"):
     log = open(log, "w")
-    p = subprocess.Popen([sys.executable, str(ROOT / "tools" / "serve_policy.py"), "--lcm-url", url,
-                          "--checkpoint", ckpt, "--policy-id", policy_id], stdout=subprocess.DEVNULL, stderr=log)
+    p = procs.start_policy(url, ckpt, extra=["--policy-id", policy_id], stdout=subprocess.DEVNULL, stderr=log)
     compare_policies.wait_policy(p, __import__("pathlib").Path(log.name))
     return p
 
 
-def stop(*procs):
-    for p in procs:
-        p.kill()
-        p.wait()
+def stop(*ps):
+    for p in ps:
+        procs.stop(p, kill=True)
 
 
 def test_summary_records_the_policy_and_refuses_another_one(tmp_path):

@@ -1,16 +1,12 @@
 """The whole ReSteer loop (tools/resteer_loop.py), smoke preset, end to end through real processes; a rerun skips all."""
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tools"))
-import dataset  # noqa: E402
-import resteer_loop  # noqa: E402
-from cli import UserError  # noqa: E402
+import dataset
+import resteer_loop
+from cli import UserError
 
 STAGES = ["demos", "base", "eval_base", "cmi_base", "steergen", "ft_steergen", "eval_steergen", "cmi_steergen",
           "srbc", "eval_srbc", "cmi_srbc", "cast_data", "ft_cast", "eval_cast", "cmi_cast"]

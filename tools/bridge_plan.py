@@ -1,6 +1,6 @@
 r"""SteerGen's bridge planning (pure): waypoints between poses and which bridges to run.
 
-    .venv/bin/python -c "import sys; sys.path.insert(0, 'tools'); import bridge_plan as b, numpy as np; \
+    .venv/bin/python -c "import bridge_plan as b, numpy as np; \
         q = np.array([0, 1, 0, 0.]); print(b.n_waypoints(np.zeros(3), q, np.array([0.1, 0, 0]), q))"   # 21
 
 Used by tools/steergen.py (which executes the plan in the sim); the rules are in its docstring.

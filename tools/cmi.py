@@ -29,14 +29,13 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import cli  # noqa: E402
-import cmi_estimators as ce  # noqa: E402
-import lcmlog  # noqa: E402
-from cli import UserError  # noqa: E402
-from simbus import OBS, SAMPLE_REPLY, SAMPLE_REQUEST, SIM_INFO, Bus, now_us  # noqa: E402
+import cli
+import cmi_estimators as ce
+import lcmlog
+from cli import UserError
+from simbus import OBS, SAMPLE_REPLY, SAMPLE_REQUEST, SIM_INFO, Bus, now_us
 
-from resteer import action_sample_reply_t, action_sample_request_t, observation_t, sim_info_t  # noqa: E402
+from resteer import action_sample_reply_t, action_sample_request_t, observation_t, sim_info_t
 
 FORMAT_VERSION = 1
 

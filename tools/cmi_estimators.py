@@ -1,6 +1,6 @@
 """KDE estimators of I(A;L|s) from action samples, and chunk -> feature reducers (pure numpy).
 
-    .venv/bin/python -c 'import sys; sys.path.insert(0, "tools"); import numpy as np, cmi_estimators as ce
+    .venv/bin/python -c 'import numpy as np, cmi_estimators as ce
     x = np.random.default_rng(0).normal(size=(10, 32, 3)) + 6 * np.arange(10)[:, None, None]
     print(ce.estimate(x, "loo_shared")["cmi"], ce.estimate(x, "paper")["cmi"])'
 

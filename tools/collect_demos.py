@@ -15,8 +15,6 @@ so re-running the same command resumes where it stopped.
 from __future__ import annotations
 
 import json
-import os
-import subprocess
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -24,6 +22,7 @@ from pathlib import Path
 
 import cli
 import lcmlog
+import procs
 import seeds
 from cli import UserError
 from expert import SCRIPTS, Expert
@@ -31,7 +30,6 @@ from simbus import ACTION, EVENT, OBS, SIM_CMD, SIM_INFO, Bus, SimClient, decode
 
 from resteer import event_t, observation_t, sim_command_t
 
-ROOT = Path(__file__).resolve().parents[1]
 FORMAT_VERSION = 1
 
 
@@ -103,15 +101,12 @@ def main(args: Args) -> int:
     proc = None
     url = args.lcm_url
     if not url:
-        url = f"udpm://239.255.76.67:{7100 + os.getpid() % 800}?ttl=0"
-        proc = subprocess.Popen([str(ROOT / "build" / "resteer-sim"), "--lcm-url", url, "--sim-id", args.sim_id,
-                                 "--envs", str(args.envs), "--threads", str(args.threads), "--scene", args.scene])
+        url = procs.private_url(7100, 800)
+        proc = procs.start_sim(url, sim_id=args.sim_id, envs=args.envs, threads=args.threads, scene=args.scene)
     try:
         run_jobs(args, url, todo, manifest, out, len(jobs), all_tasks)
     finally:
-        if proc:
-            proc.terminate()
-            proc.wait()
+        procs.stop(proc)
     report(manifest, names, jobs)
     return 0
 

@@ -17,23 +17,19 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 import subprocess
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tools"))
-import cli  # noqa: E402
-import evaluate  # noqa: E402
-import lcmlog  # noqa: E402
-import seeds  # noqa: E402
-import steer_scores  # noqa: E402
-from cli import UserError  # noqa: E402
-
-SIM = ROOT / "build" / "resteer-sim"
+import cli
+import evaluate
+import lcmlog
+import procs
+import seeds
+import steer_scores
+from cli import UserError
 
 
 @dataclass
@@ -94,21 +90,17 @@ def main(args: Args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     url, sim = args.lcm_url, None
     if not url:   # a private multicast port, never routed off the host (ttl=0)
-        url = f"udpm://239.255.76.67:{7000 + os.getpid() % 900}?ttl=0"
-        sim = subprocess.Popen([str(SIM), "--lcm-url", url, "--envs", str(args.envs), "--threads",
-                                str(args.threads), "--sim-id", "demo"], stderr=subprocess.DEVNULL)
+        url = procs.private_url(7000, 900)
+        sim = procs.start_sim(url, sim_id="demo", envs=args.envs, threads=args.threads, stderr=subprocess.DEVNULL)
     summaries = []
     try:
         for ckpt, label in zip(ckpts, labels):
             d = out / label
             d.mkdir(parents=True, exist_ok=True)
             log = d / "policy.log"
-            cmd = [sys.executable, str(ROOT / "tools" / "serve_policy.py"), "--checkpoint", ckpt,
-                   "--lcm-url", url, "--gather-ms", "10"]
-            if args.noise_scale >= 0:
-                cmd += ["--noise-scale", str(args.noise_scale)]
+            extra = ["--noise-scale", args.noise_scale] if args.noise_scale >= 0 else []
             with open(log, "w") as lf:
-                pol = subprocess.Popen(cmd, stderr=lf, stdout=subprocess.DEVNULL)
+                pol = procs.start_policy(url, ckpt, gather_ms=10, extra=extra, stdout=subprocess.DEVNULL, stderr=lf)
             try:
                 wait_policy(pol, log)
                 print(f"compare: evaluating {label} ({ckpt})", file=sys.stderr)
@@ -118,13 +110,10 @@ def main(args: Args) -> int:
                                                 sims="demo" if sim else "", sources=args.sources,
                                                 targets=args.targets, give_up_s=300))   # our own sim and policy: a dead one is an error
             finally:
-                pol.terminate()
-                pol.wait()
+                procs.stop(pol)
             summaries.append(json.loads((d / "summary.json").read_text()))
     finally:
-        if sim:
-            sim.terminate()
-            sim.wait()
+        procs.stop(sim)
     oracles = [steer_scores.oracle_of(cli.checkpoint("--checkpoints", c)) for c in ckpts]
     rates = [steer_scores.cell_rates(s, str(out / x / "summary.json")) for s, x in zip(summaries, labels)]
     shown, notes = steer_scores.oracle_labels(labels, oracles)

@@ -27,8 +27,7 @@ from pathlib import Path
 import numpy as np
 import zstandard
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import lcmlog  # noqa: E402
+import lcmlog
 
 FORMAT = "resteer-dataset"
 FORMAT_VERSION = 1

@@ -21,13 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import cli  # noqa: E402
-import dataset  # noqa: E402
-from cli import UserError  # noqa: E402
-import lcmlog  # noqa: E402
+import cli
+import dataset
+from cli import UserError
+import lcmlog
 
-from resteer import event_t, observation_t, sim_info_t  # noqa: E402
+from resteer import event_t, observation_t, sim_info_t
 
 SOURCES = ("demo", "steergen", "srbc")          # frame/episode `source` codes 0, 1, 2
 CONVERTER_VERSION = 1

@@ -1,6 +1,6 @@
 """Franka Panda / FR3 kinematics shared by the robot bridge and the droid_kitchen experts.
 
-    .venv/bin/python -c 'import sys; sys.path.insert(0, "tools"); import panda; print(panda.panda_fk(panda.RESET_JOINTS_RAD))'
+    .venv/bin/python -c 'import panda; print(panda.panda_fk(panda.RESET_JOINTS_RAD))'
 
     from panda import RESET_JOINTS_RAD, panda_fk, panda_jacobian
     T = panda_fk(RESET_JOINTS_RAD, 0.1034)           # 4x4 tool pose in the robot base frame

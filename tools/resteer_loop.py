@@ -39,23 +39,24 @@ from pathlib import Path
 
 import numpy as np
 
+import cli
+import cmi
+from cmi_vs_steerability import pearson
+import collect_demos
+import dataset
+import evaluate
+import lcmlog
+import log_to_dataset
+import procs
+import seeds
+import srbc
+import steer_scores
+import steergen
+import train_bc
+import waypoints
+from cli import UserError
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tools"))
-import cli  # noqa: E402
-import cmi  # noqa: E402
-from cmi_vs_steerability import pearson  # noqa: E402
-import collect_demos  # noqa: E402
-import dataset  # noqa: E402
-import evaluate  # noqa: E402
-import lcmlog  # noqa: E402
-import log_to_dataset  # noqa: E402
-import seeds  # noqa: E402
-import srbc  # noqa: E402
-import steer_scores  # noqa: E402
-import steergen  # noqa: E402
-import train_bc  # noqa: E402
-import waypoints  # noqa: E402
-from cli import UserError  # noqa: E402
 
 FORMAT_VERSION = 1
 # preset constants; each has a flag of the same name (-1 / "" = the preset's value)
@@ -238,16 +239,14 @@ class Loop:
     def bus(self) -> str:
         """The bus with our sim daemon (started on first use)."""
         if not self.url:
-            self.url = f"udpm://239.255.76.67:{6200 + os.getpid() % 700}?ttl=0"
+            self.url = procs.private_url(6200, 700)
         if self.sim is None and not self.args.lcm_url:
-            self.sim = subprocess.Popen([str(ROOT / "build" / "resteer-sim"), "--lcm-url", self.url, "--sim-id",
-                                         self.args.sim_id, "--envs", str(self.args.envs), "--threads",
-                                         str(self.args.threads)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            self.sim = procs.start_sim(self.url, sim_id=self.args.sim_id, envs=self.args.envs,
+                                       threads=self.args.threads, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         return self.url
 
     def close(self) -> None:
-        if self.sim is not None:
-            srbc.stop_policy(self.sim)
+        procs.stop(self.sim)
 
     def stage(self, name: str, output: Path, fn) -> None:
         st = self.stages.setdefault(name, {"done": False, "wall_s": 0.0})

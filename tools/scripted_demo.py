@@ -10,8 +10,6 @@ stdout, and saves rendered agentview frames as PNG under --out.
 """
 from __future__ import annotations
 
-import os
-import subprocess
 import sys
 import time
 from dataclasses import dataclass
@@ -19,15 +17,14 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tools"))
-import cli  # noqa: E402
-import png  # noqa: E402
-from cli import UserError  # noqa: E402
-import waypoints  # noqa: E402
-from simbus import Bus, SimClient, obs_dict  # noqa: E402
+import cli
+import procs
+import png
+from cli import UserError
+import waypoints
+from simbus import Bus, SimClient, obs_dict
 
-from resteer import image_t  # noqa: E402
+from resteer import image_t
 
 
 @dataclass
@@ -59,10 +56,9 @@ def main(args: Args) -> int:
     proc = None
     url = args.lcm_url
     if not url:
-        url = f"udpm://239.255.76.67:{7000 + os.getpid() % 900}?ttl=0"
-        proc = subprocess.Popen([str(ROOT / "build" / "resteer-sim"), "--lcm-url", url, "--sim-id",
-                                 args.sim_id, "--cameras", "agentview", "--camera-hz", "20",
-                                 "--camera-size", str(args.camera_size), "--jpeg-quality", "0"])
+        url = procs.private_url(7000, 900)
+        proc = procs.start_sim(url, sim_id=args.sim_id, extra=["--cameras", "agentview", "--camera-hz", "20",
+                                                             "--camera-size", args.camera_size, "--jpeg-quality", "0"])
     try:
         bus = Bus(url)
         sim = SimClient(bus, args.sim_id)
@@ -93,9 +89,7 @@ def main(args: Args) -> int:
               f" ({o.step} steps in {time.time() - t0:.1f} s); frames in {out}/", file=sys.stderr)
         return 0 if ok else 1
     finally:
-        if proc:
-            proc.terminate()
-            proc.wait()
+        procs.stop(proc)
 
 
 if __name__ == "__main__":

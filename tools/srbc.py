@@ -46,19 +46,20 @@ from types import SimpleNamespace
 
 import numpy as np
 
+import cli
+import cmi
+import compare_policies
+import dataset
+import evaluate
+import lcmlog
+import log_to_dataset
+import procs
+import seeds
+import srbc_plan as plan
+import train_bc
+from cli import UserError
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tools"))
-import cli  # noqa: E402
-import cmi  # noqa: E402
-import compare_policies  # noqa: E402
-import dataset  # noqa: E402
-import evaluate  # noqa: E402
-import lcmlog  # noqa: E402
-import log_to_dataset  # noqa: E402
-import seeds  # noqa: E402
-import srbc_plan as plan  # noqa: E402
-import train_bc  # noqa: E402
-from cli import UserError  # noqa: E402
 
 FORMAT_VERSION = 1
 RUNTIME = ("lcm_url", "sims", "discover_s", "stop_after", "rounds")   # do not change any result
@@ -285,13 +286,7 @@ def start_policy(args: Args, checkpoint: str, log: Path):
 
 
 def stop_policy(proc) -> None:
-    if proc is not None and proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+    procs.stop(proc, 10)
 
 
 def collect(args: Args, sel: dict, rdir: Path, rnd: int, checkpoint: str) -> dict:

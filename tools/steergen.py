@@ -46,8 +46,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import subprocess
 import sys
 import time
 import zlib
@@ -60,6 +58,7 @@ import dataset
 import lcmlog
 import log_to_dataset
 import cli
+import procs
 from cli import UserError
 from bridge_plan import OBJECT_OF_TASK, parse_pairs, plan, pose_err, quat_dist, select, track_action, waypoints
 from expert import Expert
@@ -67,7 +66,6 @@ from simbus import ACTION, EVENT, OBS, SIM_CMD, SIM_INFO, Bus, SimClient, decode
 
 from resteer import action_chunk_t, event_t, observation_t, physics_state_t, sim_command_t
 
-ROOT = Path(__file__).resolve().parents[1]
 FORMAT_VERSION = 1
 # the object each task carries (per task, from the scripts in tools/waypoints.py); 0, 2, 9 carry none
 RUNTIME = ("pairs", "select", "tuples", "max_tuples", "window", "random_keep", "seed", "limit", "envs", "threads",
@@ -376,15 +374,12 @@ def main(args: Args) -> int:
     if todo:
         url, proc = args.lcm_url, None
         if not url:
-            url = f"udpm://239.255.76.67:{7900 + os.getpid() % 800}?ttl=0"
-            proc = subprocess.Popen([str(ROOT / "build" / "resteer-sim"), "--lcm-url", url, "--sim-id", args.sim_id,
-                                     "--envs", str(args.envs), "--threads", str(args.threads)])
+            url = procs.private_url(7900, 800)
+            proc = procs.start_sim(url, sim_id=args.sim_id, envs=args.envs, threads=args.threads)
         try:
             run_jobs(args, url, todo, a, meta, finish)
         finally:
-            if proc:
-                proc.terminate()
-                proc.wait()
+            procs.stop(proc)
             prog.done()
             out.mkdir(parents=True, exist_ok=True)
             save(False)

@@ -39,14 +39,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tools"))
-sys.path.insert(0, str(ROOT))
-import cli  # noqa: E402
-import dataset  # noqa: E402
-import lcmlog  # noqa: E402
-import png  # noqa: E402
-from policy import model as pm  # noqa: E402
+import cli
+import dataset
+import lcmlog
+import png
+from policy import model as pm
 
 STATE_FORMAT, STATE_VERSION = "resteer-bc-state", 1
 RUNTIME = ("out", "stop_at", "ckpt_every", "progress")   # do not change the result
