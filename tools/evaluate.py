@@ -642,8 +642,12 @@ def connect(args: Args, out: Path) -> Evaluator:
         bus.subscribe(ACTION, action_chunk_t, ev.on_action)
     t_end = time.time() + args.discover_s
     # past --discover-s: wait on while the bus is silent, or briefly for a heard sim's second heartbeat
-    while time.time() < t_end or not ev.heard or (not ev.sims and ev.candidates and time.time() < t_end + 3):
+    first_heard = None
+    while (time.time() < t_end or not ev.heard
+           or (not ev.sims and ev.candidates and time.time() < (first_heard or time.time()) + 3)):
         bus.handle(0.1)
+        if ev.heard and first_heard is None:
+            first_heard = time.time()
         if not ev.heard:   # say so after WAIT_S, wait on (or give up after --give-up-s)
             ev.waiting("no sim on the bus", ev.how("sim"), t_end - args.discover_s, time.time())
     missing = [s for s in args.sims.split(",") if s and s not in ev.heard]
