@@ -255,6 +255,7 @@ class Daemon {
   // a flood of bad messages must not flood stderr or the bus: unattributable rejections (no env, no
   // request id) publish at most kRejectEventsPerS events per second; stderr gets the first
   // kRejectLinesFirst lines, then one per kRejectLinesEvery (all are counted in sim_info)
+  static constexpr int64_t kDrainUs = 50000;  // longest uninterrupted message handling of the main loop, us
   static constexpr size_t kMaxPending = 32;  // scheduled instructions per env: more are refused
   static constexpr int kRejectEventsPerS = 10, kRejectLinesFirst = 100, kRejectLinesEvery = 1000;
   int64_t reject_window_us_ = 0;

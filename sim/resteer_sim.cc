@@ -132,7 +132,10 @@ int Daemon::run_lockstep() {
     }
     republish_waiting();
     wait_bus(std::min(next_info, next_republish_) - now_us() + 1);
-    while (!shutdown_ && lcm_.handleTimeout(0) > 0) {
+    // drain what is queued, but for at most kDrainUs: a continuous stream of messages (a busy bus,
+    // or a flood) must not starve the heartbeat and the lock-step re-publish
+    const int64_t drain_end_us = now_us() + kDrainUs;
+    while (!shutdown_ && now_us() < drain_end_us && lcm_.handleTimeout(0) > 0) {
     }
     render_pending();
   }
