@@ -300,9 +300,7 @@ class Evaluator:
         why = self.contradicts(s)
         if why:
             self.ignored_infos += 1
-            if (why, s.sim_id) not in self.warned:   # once: a forged heartbeat repeats
-                self.warned.add((why, s.sim_id))
-                print(f"\nwarning: sim {s.sim_id} {why}", file=sys.stderr)
+            self.warn_once((why, s.sim_id), f"sim {s.sim_id} {why}")   # once: a forged heartbeat repeats
             return
         if not self.tasks:
             self.tasks, self.names = list(s.task_instructions), list(s.task_names)
@@ -324,6 +322,12 @@ class Evaluator:
                         self.answered(ro, now)
             elif now - ro["start_t"] > 2 * self.args.sim_timeout_s:
                 self.retry(ro, f"{s.sim_id}/{env} is not running it (sim restarted?)", counted=ro.get("started", False))
+
+    def warn_once(self, key, text: str) -> None:
+        """One stderr warning per key (hostile senders repeat themselves)."""
+        if key not in self.warned:
+            self.warned.add(key)
+            print(f"\nwarning: {text}", file=sys.stderr)
 
     def repeated(self, s) -> bool:
         """A new sim is adopted on the second identical announcement (scene, tasks, envs, action
@@ -470,10 +474,8 @@ class Evaluator:
                 return self.retry(ro, f"{e.sim_id}/{e.env_id}: {e.message}")
             if e.sim_id in self.sims:   # another sender's bad message: not this evaluation's business
                 self.foreign += 1
-                if ("foreign", e.sim_id) not in self.warned:
-                    self.warned.add(("foreign", e.sim_id))
-                    print(f"\nwarning: sim {e.sim_id} rejected another sender's message ({e.message}); such "
-                          "rejections are ignored (counted as foreign rejections)", file=sys.stderr)
+                self.warn_once(("foreign", e.sim_id), f"sim {e.sim_id} rejected another sender's message "
+                               f"({e.message}); such rejections are ignored (counted as foreign rejections)")
             return
         if e.type == event_t.ERROR and e.sim_id not in self.sims:   # a policy's error about one of our envs
             for ro in self.running.values():
@@ -497,10 +499,8 @@ class Evaluator:
             why = self.impossible_end(e, k if switched and ended and i != j else 0)
             if why:   # forged or corrupt: ignored; the sim's own end of the episode is still to come
                 self.ignored_events += 1
-                if ("end", e.sim_id) not in self.warned:
-                    self.warned.add(("end", e.sim_id))
-                    print(f"\nwarning: ignoring an impossible EPISODE_END for {e.sim_id}/{e.env_id} ({why}); "
-                          "further ones are only counted", file=sys.stderr)
+                self.warn_once(("end", e.sim_id), f"ignoring an impossible EPISODE_END for {e.sim_id}/{e.env_id} "
+                               f"({why}); further ones are only counted")
                 return
             if not ended or not switched:
                 return self.retry(ro, f"{e.sim_id}/{e.env_id}: episode ended without the switch"
