@@ -1,6 +1,7 @@
 # ReSteer-LCM build. `make` installs system packages (Debian/Ubuntu, as root),
 # creates .venv with the pinned Python requirements, generates LCM code and
-# builds the sim daemon. `make test` runs the tests, `make demo` the demo.
+# builds the sim daemon. `make test` runs the tests, `make demo` the demo, `make data` re-makes the
+# bundled checkpoints' kind of training datasets, byte for byte (data/SHA256SUMS).
 SHELL := /bin/bash
 PY_BOOT ?= python3
 VENV := .venv
@@ -26,7 +27,7 @@ endif
 # netns wrapper: private loopback with a multicast route, so udpm traffic never leaves the host
 NETNS := unshare --net sh -c 'ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec "$$@"' sh
 
-.PHONY: all deps test demo demo-scripted bench resteer resteer-full clean
+.PHONY: all deps test demo demo-scripted bench resteer resteer-full data clean
 all: $(SIM) $(BUILD)/zero-client $(BUILD)/decode-check $(BUILD)/.pyready
 
 deps: $(BUILD)/.apt $(VENV)/.ready
@@ -103,7 +104,33 @@ resteer: all
 	$(NETNS) $(PY) tools/resteer_loop.py --preset quick
 
 resteer-full: all
-	$(NETNS) $(PY) tools/resteer_loop.py --preset full --write-docs
+	$(NETNS) $(PY) tools/resteer_loop.py --preset full
+
+# the bundled checkpoints' training datasets, re-made deterministically (~8 min on 2 cores): each step is
+# skipped when its dataset exists, and collect_demos / steergen resume an interrupted run where it stopped;
+# then their sha256 must equal data/SHA256SUMS (the same episodes give the same bytes)
+DATASETS := data/demos_v4.rsd.zst data/demos_v4_pp.rsd.zst data/demos_v4_td.rsd.zst \
+            data/steergen_follow_v4/steergen.rsd.zst
+data: $(DATASETS)
+	cd data && sha256sum -c SHA256SUMS
+
+data/demos_v4.rsd.zst: | all
+	$(NETNS) $(PY) tools/collect_demos.py --per-task 50 --out data/demos_v4
+	$(PY) tools/log_to_dataset.py data/demos_v4 --out $@
+
+data/demos_v4_pp.rsd.zst: | all
+	$(NETNS) $(PY) tools/collect_demos.py --per-task 250 --seed-base 500 --tasks push_plate_to_front_of_stove \
+	  --out data/demos_v4_pp
+	$(PY) tools/log_to_dataset.py data/demos_v4_pp --out $@
+
+data/demos_v4_td.rsd.zst: | all
+	$(NETNS) $(PY) tools/collect_demos.py --per-task 50 --seed-base 500 --expert-seed 2 \
+	  --tasks open_top_drawer_put_bowl_inside --out data/demos_v4_td
+	$(PY) tools/log_to_dataset.py data/demos_v4_td --out $@
+
+data/steergen_follow_v4/steergen.rsd.zst: | all data/demos_v4.rsd.zst
+	$(NETNS) $(PY) tools/steergen.py --demos data/demos_v4.rsd.zst --steps 0:50:5 --follow-target --threads 2 \
+	  --out data/steergen_follow_v4
 
 clean:
 	rm -rf $(BUILD)

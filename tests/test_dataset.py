@@ -116,7 +116,7 @@ def test_converter_frames_labels_stages_and_republished_steps(tmp_path, capsys):
     arr, meta = convert(tmp_path, [tmp_path / "logs"])
     assert "1 undecodable messages on RESTEER_OBS" in capsys.readouterr().err
     assert meta["episode_files"] == ["b.lcmlog.zst", "sub/rec.lcmlog", "sub/rec.lcmlog"]
-    assert list(arr["episode_id"]) == [9, 5, 7] and list(arr["episode_env_id"]) == [0, 0, 1]
+    assert list(arr["episode_id"]) == [9, 5, 7] and "episode_env_id" not in arr
     assert list(arr["episode_frame_count"]) == [N] * 3 and list(arr["episode_frame_start"]) == [0, N, 2 * N]
     assert arr["step"].dtype == np.int32 and list(arr["step"]) == list(range(N)) * 3
     assert list(arr["episode"]) == [0] * N + [1] * N + [2] * N

@@ -147,16 +147,28 @@ def test_when_chain_completes_with_the_expert(tmp_path, first, then):
 
 
 def test_at_step_prints_its_confirmation_when_applied():
+    """The episode is held at its start (lock-step, no policy yet) until the injector has published the
+    switch (its "waiting for step" line), then the expert runs it: with the expert started first, an
+    80-step episode (~1-2 s) could pass step 60 or end before a slow-starting injector looked for it."""
     url = bus_url()
-    with sim_daemon(url, "--info-hz", 10), expert(url):
+    with sim_daemon(url, "--info-hz", 10):
         sim = client(url)
         seen = record(sim)
-        sim.reset(0, seed=4, instruction=TASKS[BOWL], step_limit=80)
-        r = subprocess.run(INJECT + ["turn_on_stove", "--lcm-url", url, "--sim-id", "test-sim", "--env", "0",
-                                     "--at-step", "60"], capture_output=True, text=True, timeout=30)
-        sim.wait(lambda: seen and seen[-1].episode_over, "the episode to end", 20)
-    assert r.returncode == 0, r.stderr
-    assert [json.loads(x) for x in r.stdout.splitlines()] == [
+        sim.reset(0, seed=4, instruction=TASKS[BOWL], step_limit=80)   # no policy: it waits at its start
+        p = subprocess.Popen(INJECT + ["turn_on_stove", "--lcm-url", url, "--sim-id", "test-sim", "--env", "0",
+                                       "--at-step", "60"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            r, _, _ = select.select([p.stderr], [], [], 20)
+            line = p.stderr.readline() if r else ""
+            assert line.startswith("inject: waiting for step 60 on test-sim/0"), line + p.stderr.read()
+            with expert(url):
+                out, err = p.communicate(timeout=30)
+                sim.wait(lambda: seen and seen[-1].episode_over, "the episode to end", 20)
+        finally:
+            p.kill()
+            p.wait()
+    assert p.returncode == 0, err
+    assert [json.loads(x) for x in out.splitlines()] == [
         dict(sim_id="test-sim", env=0, step=60, instruction=TASKS[STOVE])]
     assert checked_switch(seen, TASKS[STOVE]) == 60
 

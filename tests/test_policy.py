@@ -184,6 +184,19 @@ def test_cotraining_weights(data):
     assert (counts > 0).all()
 
 
+def test_share_mix_draws_each_dataset_at_its_share_whatever_its_size():
+    infos = [{"frames": 150, "weight": 0.5}, {"frames": 60, "weight": 0.2}, {"frames": 3000, "weight": 0.3}]
+    train_bc.apply_mix(infos, "share")
+    assert [d["weight"] for d in infos] == [0.5, 0.2, 0.3]          # the user's values stay recorded
+    assert np.allclose([d["share"] for d in infos], [0.5, 0.2, 0.3])
+    idx = train_bc.Sampler(infos)(np.random.default_rng(0), 200_000)
+    got = np.bincount(np.searchsorted([150, 210, 3210], idx, side="right"), minlength=3) / len(idx)
+    assert np.allclose(got, [0.5, 0.2, 0.3], atol=0.005)
+    frame = [{"frames": 150, "weight": 0.5}]
+    train_bc.apply_mix(frame, "frame")
+    assert frame == [{"frames": 150, "weight": 0.5}]                # frame mode: nothing added
+
+
 def test_chunk_padding():
     ci, pad = train_bc.chunk_index(np.array([0, 0, 0, 1, 1]), 4)
     assert ci.tolist()[1] == [1, 2, 2, 2] and pad.tolist()[1] == [False, False, True, True]

@@ -1,4 +1,5 @@
-"""The whole ReSteer loop (tools/resteer_loop.py), smoke preset, end to end through real processes; a rerun skips all."""
+"""The whole ReSteer loop (tools/resteer_loop.py), smoke preset, end to end through real processes; a rerun skips all.
+The SRBC-recipe and seed flags: the srbc.Args they build (no rollouts)."""
 import json
 
 import numpy as np
@@ -10,6 +11,37 @@ from cli import UserError
 
 STAGES = ["demos", "base", "eval_base", "cmi_base", "steergen", "ft_steergen", "eval_steergen", "cmi_steergen",
           "srbc", "eval_srbc", "cmi_srbc", "cast_data", "ft_cast", "eval_cast", "cmi_cast"]
+
+
+def test_srbc_recipe_and_seed_flags_build_the_srbc_args(tmp_path):
+    out = tmp_path / "o"
+    srbc_of = lambda **kw: resteer_loop.srbc_args(resteer_loop.resolve(  # noqa: E731
+        resteer_loop.Args(preset="smoke", out=str(out), **kw)), out, "sim")
+    demos, bridges = out / "demos.rsd.zst", out / "steergen" / "steergen.rsd.zst"
+    sa, c = srbc_of(), resteer_loop.resolve(resteer_loop.Args(preset="smoke"))
+    # seed 0: today's chain (train_bc seed 0, srbc seed 1, SteerGen init, 1:3:15 per frame, prefix keep, 1 round)
+    assert (c["seed"], sa.seed, sa.init, sa.collect_checkpoint) == (0, 1, str(out / "ft_steergen" / "policy"),
+                                                                    str(out / "ft_steergen" / "policy"))
+    assert (sa.train_data, sa.srbc_weight, sa.train_mix) == (f"{demos}:1,{bridges}:3", 15.0, "frame")
+    assert (sa.prefix, sa.rounds, sa.out) == ("keep", 1, str(out / "srbc"))
+    assert resteer_loop.srbc_round(c, out) == out / "srbc" / "round-00"
+    assert srbc_of(seed=3).seed == 4
+    sa = srbc_of(srbc_mix="share", srbc_weights="4:2:4")
+    assert (sa.train_data, sa.srbc_weight, sa.train_mix) == (f"{demos}:4,{bridges}:2", 4.0, "share")
+    sa = srbc_of(srbc_init="base", srbc_prefix="drop")      # collection stays with the SteerGen policy
+    assert (sa.init, sa.collect_checkpoint, sa.prefix) == (str(out / "base" / "policy"),
+                                                           str(out / "ft_steergen" / "policy"), "drop")
+    c = resteer_loop.resolve(resteer_loop.Args(preset="smoke", srbc_rounds=2))
+    assert resteer_loop.srbc_round(c, out) == out / "srbc" / "round-01" and srbc_of(srbc_rounds=2).rounds == 2
+    resteer_loop.Args(preset="smoke", out=str(out), seed=2, srbc_mix="share", srbc_weights="1:1:2").check()
+    for bad in [dict(srbc_weights="1:2"), dict(srbc_weights="1:-3:15"), dict(srbc_weights="0:0:0"),
+                dict(srbc_weights="a:b:c"), dict(srbc_mix="x"), dict(srbc_init="x"), dict(srbc_prefix="x"),
+                dict(srbc_rounds=0), dict(seed=-2)]:
+        with pytest.raises(UserError):
+            resteer_loop.Args(preset="smoke", out=str(out), **bad).check()
+        with pytest.raises(UserError):              # main refuses them before anything runs
+            resteer_loop.main(resteer_loop.Args(preset="smoke", out=str(out), **bad))
+    assert not out.exists()
 
 
 def test_smoke_loop_end_to_end_then_rerun_skips_everything(tmp_path, capsys):
@@ -42,6 +74,8 @@ def test_smoke_loop_end_to_end_then_rerun_skips_everything(tmp_path, capsys):
     demos, _ = dataset.load(str(out / "demos.rsd.zst"))     # 2 tasks x 4 + 2 extra stove demos (--extra-demos)
     assert len(demos["episode_id"]) == 10 and (out / "demos_extra0" / "manifest.json").exists()
     assert "H2: Pearson r" in md and "| **total** |" in md and "--preset smoke" in md
+    assert ("SRBC recipe: init steergen, demos : bridges : SRBC weights 1:3:15 (per frame), prefix keep, 1 round(s) "
+            "of 300 steps; training seed 0 (srbc seed 1).") in md
     # the chain of checkpoints: base -> SteerGen -> SRBC; base -> CAST-style; co-training weights
     info = lambda p: json.loads((out / p / "config.json").read_text())["info"]  # noqa: E731
     assert info("ft_steergen/policy")["init"]["path"] == str(out / "base" / "policy")

@@ -1,7 +1,9 @@
 """The reported results are traceable: docs/results/index.json checks out (files, sha256 of the
 checkpoints' weights, rollout counts, no two disagreeing summaries of one checkpoint and protocol),
 docs/results.md's table is the one the index writes, every result number in README.md and
-docs/results.md comes from an indexed summary, and oracle-assisted results are labelled."""
+docs/results.md comes from an indexed summary, oracle-assisted results are labelled, and every
+committed summary names its checkpoint and agrees with every other one of the same weights, grid,
+seed, layout purpose and noise scale."""
 import json
 import re
 from pathlib import Path
@@ -60,3 +62,41 @@ def test_oracle_results_are_labelled():
     for e in results_index.load()["results"]:
         assert e["oracle"] == bool(steer_scores.oracle_of(str(ROOT / e["checkpoint"]))), e["label"]
     assert "[oracle]" in (ROOT / "docs" / "results.md").read_text()
+
+
+def summary_groups(paths) -> dict:
+    """{(weights sha256, protocol and grid, eval seed, layout purpose, noise scale): [(path, scores)]}
+    of evaluation summaries; scores = steerability, single-task success, rollouts, per-cell rates."""
+    groups: dict = {}
+    for p in paths:
+        s = json.loads(Path(p).read_text())
+        prov, c = s["provenance"], s.get("config", {})
+        pol = prov["policy"]
+        key = (pol["weights_sha256"], prov["protocol"], tuple(c.get("switch_steps") or ()), c.get("single_task"),
+               c.get("sources"), c.get("targets"), c.get("cells"), c.get("step_limit"), prov["seed"],
+               c.get("layout_purpose", "eval"), pol.get("noise_scale"), pol.get("n_execute"))
+        scores = (results_index.finite(s["steerability_score"]), s["single_task_success"], s["num_rollouts"],
+                  steer_scores.cell_rates(s))
+        groups.setdefault(key, []).append((str(p), scores))
+    return groups
+
+
+def disagreements(paths) -> list:
+    return [[p for p, _ in g] for g in summary_groups(paths).values() if any(sc != g[0][1] for _, sc in g)]
+
+
+def test_no_two_committed_summaries_of_one_checkpoint_protocol_and_seed_disagree(tmp_path):
+    paths = sorted((ROOT / "docs" / "results").rglob("summary.json"))
+    assert len(paths) >= 8
+    for p in paths:
+        assert (json.loads(p.read_text()).get("provenance") or {}).get("policy", {}).get("weights_sha256"), p
+    assert disagreements(paths) == []
+    s = json.loads(paths[0].read_text())          # the check can fail: a copy with one cell changed
+    (tmp_path / "same.json").write_text(json.dumps(s))
+    src = next(iter(s["per_task"]))
+    tg = next(iter(s["per_task"][src]["success_rate"]))
+    k = next(iter(s["per_task"][src]["success_rate"][tg]))
+    s["per_task"][src]["success_rate"][tg][k] = 1.0 - s["per_task"][src]["success_rate"][tg][k]
+    (tmp_path / "changed.json").write_text(json.dumps(s))
+    assert disagreements([paths[0], tmp_path / "same.json"]) == []
+    assert disagreements([paths[0], tmp_path / "changed.json"]) == [[str(paths[0]), str(tmp_path / "changed.json")]]

@@ -29,7 +29,7 @@ import lcmlog
 from resteer import event_t, observation_t, sim_info_t
 
 SOURCES = ("demo", "steergen", "srbc")          # frame/episode `source` codes 0, 1, 2
-CONVERTER_VERSION = 1
+CONVERTER_VERSION = 2      # 2: no episode_env_id (byte-identical datasets from re-collected demos)
 DECODE = {"RESTEER_OBS": observation_t, "RESTEER_EVENT": event_t, "RESTEER_SIM_INFO": sim_info_t}
 JOINT_VELOCITY_SCENES = ("droid_kitchen", "droid_real")   # 8-D actions: 7 joint velocities + gripper 0..1
 STATE = ("time_s", "qpos", "qvel", "qacc_warmstart", "ctrl", "act", "mocap_pos", "mocap_quat")
@@ -211,7 +211,7 @@ def episode_arrays(ep: Episode, source: int) -> tuple[dict, dict]:
         success = 0 <= fin.task_index < fin.n_tasks and bool(fin.task_success[fin.task_index])
     episode = {
         "episode_id": np.int64(ep.key[2]), "episode_layout_seed": np.int64(o0.layout_seed),
-        "episode_env_id": np.int32(ep.key[1]), "episode_frame_count": np.int32(n),
+        "episode_frame_count": np.int32(n),     # no env slot: that is scheduling, and the same episodes give the same bytes
         "episode_step_start": np.int32(o0.step), "episode_success": np.bool_(success),
         "episode_task_id": np.int16(fin.task_index), "episode_source": np.int8(source),
         "episode_end_reason": np.int8(ep.end.end_reason if ep.end is not None else 0),

@@ -12,8 +12,10 @@ eval_base · cmi_base (states.lcmlog = the first --states-per-task demo episodes
 concatenated; the same log scores every checkpoint) · steergen (step-matched bridges at steps
 0:50:--sg-stride with --follow-target, selected by the base's low-CMI tuples) · ft_steergen
 (--init base, demos:1,steergen:3) · eval/cmi · srbc (tools/srbc.py on eval_steergen, pair band,
-init and collect = the SteerGen policy, demos:1,steergen:3 + SRBC at 15; the smoke preset collects
-with the scripted expert instead, --srbc-policy) · eval/cmi · cast (CAST-style: the selected bridges
+collect = the SteerGen policy (the smoke preset: the scripted expert, --srbc-policy), fine-tuned from
+--srbc-init steergen|base on demos : bridges : SRBC = --srbc-weights 1:3:15, per frame or as
+per-dataset shares (--srbc-mix frame|share), --srbc-prefix keep|drop, --srbc-rounds: the last
+round's checkpoint is the row) · eval/cmi · cast (CAST-style: the selected bridges
 cut to their first --snippet-frames frames, fine-tuned from base on demos:1,cast:3) · eval/cmi ·
 with --sg-random 1 also a random SteerGen subset of the same size (H3) · results (results.md:
 scores ± SE, single-task success (j = i, k = 0), CMI, curves, figures, stage wall times, Pearson r of CMI vs
@@ -21,7 +23,9 @@ steerability with a scatter plot). Base and SRBC are evaluated with --eval-repea
 cell, the side checkpoints (SteerGen, CAST-style, random subset) with --side-repeats. A stage
 whose output is complete is skipped (the tools resume themselves otherwise); config.json holds the
 resolved presets (a rerun with other values is refused), stages.json every stage's wall time
-(both atomic; an interrupted stage's time counts). stdout: the results table.
+(both atomic; an interrupted stage's time counts). --seed s: train_bc seed s in every training
+stage, srbc seed s + 1 (demos, bridges, evaluations and CMI do not depend on it), so recipes can
+be compared over seeds. stdout: the results table.
 """
 from __future__ import annotations
 
@@ -65,7 +69,8 @@ QUICK = dict(tasks="all", per_task=10, hidden=256, layers=3, batch=256, base_ste
              eval_repeats=1, step_limit=300, states_per_task=2, cmi_steps="0:50:10", cmi_samples=32,
              cmi_low_fraction=0.5, sg_stride=10, sg_demo_pairs=1, sg_random=0, srbc_band="0.2:0.9", srbc_attempts=50,
              srbc_batch=10, srbc_max_rollouts=300, srbc_total=2000, srbc_policy="serve", snippet_frames=5,
-             side_repeats=1, extra_demos="")
+             side_repeats=1, extra_demos="", seed=0, srbc_mix="frame", srbc_weights="1:3:15", srbc_init="steergen",
+             srbc_prefix="keep", srbc_rounds=1)
 PRESETS = {
     "smoke": dict(QUICK, tasks="open_middle_drawer,turn_on_stove", per_task=4, hidden=64, layers=2, batch=64,
                   base_steps=1500, ft_steps=300, srbc_steps=300, eval_quick=0, eval_sources="0,9", eval_targets="0,9",
@@ -86,6 +91,8 @@ EXPERT = f"{sys.executable} {ROOT / 'tools' / 'expert.py'} --lcm-url {{lcm_url}}
 ROWS = {"base": "base", "steergen": "+SteerGen", "srbc": "+SteerGen+SRBC", "cast": "CAST-style",
         "steergen_random": "+SteerGen (random subset)"}
 FULL_REPEAT_LABELS = ("base", "srbc")   # evaluated with --eval-repeats; the side checkpoints with --side-repeats
+CHOICES = dict(srbc_policy=("serve", "expert"), srbc_mix=("frame", "share"), srbc_init=("steergen", "base"),
+               srbc_prefix=("keep", "drop"))
 
 
 @dataclass
@@ -128,6 +135,12 @@ class Args:
     snippet_frames: int = -1       # CAST-style: frames kept of each bridge (its first action snippet)
     side_repeats: int = -1         # rollouts per cell of the SteerGen, CAST-style and random-subset evaluations (eval_quick 0)
     extra_demos: str = ""          # more demos of some tasks: comma list of task:count:seed_base:expert_seed, or none
+    seed: int = -1                 # training seed: train_bc --seed of every training stage, srbc --seed seed + 1
+    srbc_mix: str = ""             # SRBC fine-tune weights: frame (per-frame multipliers) or share (per-dataset shares)
+    srbc_weights: str = ""         # SRBC fine-tune weights D:B:S of demos : SteerGen bridges : SRBC set
+    srbc_init: str = ""            # SRBC fine-tune (round 0) from steergen (the SteerGen policy) or base (D u D_succ)
+    srbc_prefix: str = ""          # SRBC episodes: keep the [0, k) source prefix or drop it (srbc --prefix)
+    srbc_rounds: int = -1          # SRBC collect -> fine-tune rounds (srbc --rounds); the last round's is the row
 
     def check(self) -> None:
         """The preset with its overrides, every value checked (nothing runs yet)."""
@@ -191,9 +204,44 @@ def resolve(args: Args) -> dict:
         given = getattr(args, k)
         if given not in (-1, ""):
             cfg[k] = type(v)(given)
-    if cfg["srbc_policy"] not in ("serve", "expert"):
-        raise UserError(f"--srbc-policy {cfg['srbc_policy']!r}: serve or expert")
+    for k, options in CHOICES.items():
+        cli.choice("--" + k.replace("_", "-"), cfg[k], options)
+    srbc_weights(cfg["srbc_weights"])
+    cli.positive("--srbc-rounds", cfg["srbc_rounds"])       # srbc seed + round: tools/seeds.py
+    cli.in_range("--seed", cfg["seed"], 0, seeds.MAX_ROLLOUT_SEED - cfg["srbc_rounds"])
     return cfg
+
+
+def srbc_weights(spec: str) -> tuple[float, float, float]:
+    """'D:B:S' -> the weights of demos, SteerGen bridges and the SRBC set (finite, >= 0, not all 0)."""
+    try:
+        w = tuple(float(x) for x in spec.split(":"))
+    except ValueError:
+        w = ()
+    if len(w) != 3 or not all(math.isfinite(x) and x >= 0 for x in w) or not sum(w) > 0:
+        raise UserError(f"--srbc-weights {spec!r}: want D:B:S, three finite weights >= 0, not all 0, e.g. 1:3:15")
+    return w
+
+
+def srbc_round(c: dict, out: Path) -> Path:
+    """The SRBC run's last round directory: its ckpt/policy is the loop's SRBC checkpoint, round.json the marker."""
+    return out / "srbc" / f"round-{c['srbc_rounds'] - 1:02d}"
+
+
+def srbc_args(c: dict, out: Path, sim_id: str) -> srbc.Args:
+    """tools/srbc.py's arguments of the SRBC stage (the bus is added when it runs). Round 0 collects with the
+    SteerGen policy and fine-tunes --srbc-init; later rounds collect with and fine-tune the previous result."""
+    d, b, s = srbc_weights(c["srbc_weights"])
+    base, sg = out / "base" / "policy", out / "ft_steergen" / "policy"
+    return srbc.Args(out=str(out / "srbc"), eval=str(out / "eval_steergen"), group="pair", band=c["srbc_band"],
+                     init=str(base if c["srbc_init"] == "base" else sg), collect_checkpoint=str(sg),
+                     train_data=f"{out / 'demos.rsd.zst'}:{d:g},{out / 'steergen' / 'steergen.rsd.zst'}:{b:g}",
+                     srbc_weight=s, train_mix=c["srbc_mix"], prefix=c["srbc_prefix"], rounds=c["srbc_rounds"],
+                     seed=c["seed"] + 1, attempts=c["srbc_attempts"], batch=c["srbc_batch"],
+                     max_rollouts=c["srbc_max_rollouts"], total=c["srbc_total"], train_steps=c["srbc_steps"],
+                     train_lr=c["ft_lr"], train_warmup=min(200, c["srbc_steps"] // 5), train_batch=c["batch"],
+                     step_limit=c["step_limit"], sims=sim_id, discover_s=1.0,
+                     policy=EXPERT if c["srbc_policy"] == "expert" else "serve")
 
 
 def command(args: Args) -> str:
@@ -270,7 +318,7 @@ class Loop:
     def train(self, name: str, data: str, steps: int, init: str = "") -> Path:
         d = self.out / name
         ta = train_bc.Args(data=data, out=str(d), steps=steps, batch=self.c["batch"], hidden=self.c["hidden"],
-                           layers=self.c["layers"], init=init, ckpt_every=max(steps // 4, 1),
+                           layers=self.c["layers"], init=init, seed=self.c["seed"], ckpt_every=max(steps // 4, 1),
                            progress=sys.stderr.isatty(),
                            **(dict(lr=self.c["ft_lr"], warmup=min(200, steps // 5)) if init else
                               dict(warmup=min(500, steps // 5))))
@@ -354,8 +402,12 @@ def report(loop: Loop, labels: list[str], link) -> str:
     figures(rows, loop.out)
     r = pearson([x["cmi"] for x in rows], [x["s"]["steerability_score"] for x in rows])
     st, cfg = loop.stages, loop.c
-    lines = [f"# ReSteer loop results ({cfg['preset']} preset)", "", "Reproduce (inside the netns wrapper, "
-             "see the Makefile):", "", "```", command(loop.args), "```", "",
+    srbc_recipe = (f"SRBC recipe: init {cfg['srbc_init']}, demos : bridges : SRBC weights {cfg['srbc_weights']} "
+                   f"({'per-dataset shares' if cfg['srbc_mix'] == 'share' else 'per frame'}), prefix "
+                   f"{cfg['srbc_prefix']}, {cfg['srbc_rounds']} round(s) of {cfg['srbc_steps']} steps; training "
+                   f"seed {cfg['seed']} (srbc seed {cfg['seed'] + 1}).")
+    lines = [f"# ReSteer loop results ({cfg['preset']} preset)", "", srbc_recipe, "",
+             "Reproduce (inside the netns wrapper, see the Makefile):", "", "```", command(loop.args), "```", "",
              "| checkpoint | steerability (j != i) | incl. j = i | single-task (j = i, k = 0) | CMI (mean normalized) "
              "| rollouts |", "|---|---|---|---|---|---|"]
     for x in rows:
@@ -417,22 +469,15 @@ def main(args: Args) -> int:
         ckpt["steergen"] = loop.train("ft_steergen", data, c["ft_steps"], str(ckpt["base"]))
         loop.evaluate("steergen", ckpt["steergen"])
         loop.cmi("steergen", ckpt["steergen"])
-        srbc_out = out / "srbc"
-        sa = srbc.Args(out=str(srbc_out), eval=str(out / "eval_steergen"), group="pair", band=c["srbc_band"],
-                       init=str(ckpt["steergen"]), collect_checkpoint=str(ckpt["steergen"]), train_data=data,
-                       srbc_weight=15.0, attempts=c["srbc_attempts"], batch=c["srbc_batch"],
-                       max_rollouts=c["srbc_max_rollouts"], total=c["srbc_total"], train_steps=c["srbc_steps"],
-                       train_lr=c["ft_lr"], train_warmup=min(200, c["srbc_steps"] // 5), train_batch=c["batch"],
-                       step_limit=c["step_limit"], sims=args.sim_id, discover_s=1.0,
-                       policy=EXPERT if c["srbc_policy"] == "expert" else "serve")
+        sa, last = srbc_args(c, out, args.sim_id), srbc_round(c, out)
 
         def srbc_stage():
             try:
                 srbc.main(srbc.Args(**{**asdict(sa), "lcm_url": loop.bus()}))
             except UserError as e:     # nothing in the band, or no success: say what to widen
                 raise UserError(f"srbc: {e} (widen --srbc-band, e.g. 0:1, or raise --srbc-max-rollouts)") from None
-        loop.stage("srbc", srbc_out / "round-00" / "round.json", srbc_stage)
-        ckpt["srbc"] = srbc_out / "round-00" / "ckpt" / "policy"
+        loop.stage("srbc", last / "round.json", srbc_stage)
+        ckpt["srbc"] = last / "ckpt" / "policy"
         loop.evaluate("srbc", ckpt["srbc"])
         loop.cmi("srbc", ckpt["srbc"])
         cast = out / "cast.rsd.zst"

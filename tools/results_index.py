@@ -13,6 +13,14 @@ DIR/rollouts.jsonl (compressed) under docs/results/<protocol>/<label>/ and recor
 the summary's provenance; `check` fails (exit 1) if a file is missing, a summary's policy sha256
 differs from the entry's or from the checkpoint's weights, the rollouts do not give the summary's
 count, or two entries of one checkpoint, protocol and seed disagree.
+
+Over training seeds: `add --group NAME --train-seed N` marks an entry as training seed N of a
+method (entries without them, as all older ones, are single results). `table` then appends an "Over
+training seeds" table (tools/seed_report.py's numbers) for every group with >= 2 entries on one
+protocol: seeds, steerability mean ± SE over seeds, and the paired difference to the reference
+group of that protocol, over seeds (paired by train seed) and over the j != i cells. The reference
+is the group named by the index's top-level "reference" field (edit index.json) if it has entries on
+that protocol, else the protocol's first group in index order. Without groups the table is as before.
 """
 from __future__ import annotations
 
@@ -34,7 +42,8 @@ FORMAT, FORMAT_VERSION = "resteer-results-index", 1
 BEGIN, END = "<!-- results-index:begin -->", "<!-- results-index:end -->"
 
 
-def load(path: Path = INDEX) -> dict:
+def load(path: Path | None = None) -> dict:
+    path = INDEX if path is None else path   # looked up at call time (tests point INDEX elsewhere)
     if not path.exists():
         return {"format": FORMAT, "format_version": FORMAT_VERSION, "results": []}
     d = json.loads(path.read_text())
@@ -89,6 +98,10 @@ def add(args) -> int:
         "steerability": finite(summary["steerability_score"]), "steerability_se": finite(summary["steerability_score_se"]),
         "single_task": summary["single_task_success"], "num_rollouts": summary["num_rollouts"],
     }
+    if args.group:
+        entry["group"] = args.group
+    if args.train_seed is not None:
+        entry["train_seed"] = args.train_seed
     index = load()
     index["results"] = [e for e in index["results"] if (e["label"], e["protocol"]) != (args.label, protocol)]
     index["results"].append(entry)
@@ -140,7 +153,51 @@ def table(index: dict) -> str:
     _, notes = steer_scores.oracle_labels([e["label"] for e in index["results"]],
                                           [e["oracle_reason"] if e["oracle"] else "" for e in index["results"]])
     rows += [""] + notes
-    return "\n".join(rows).rstrip() + "\n"
+    text = "\n".join(rows).rstrip() + "\n"
+    seeds = seeds_table(index)
+    return text + "\n" + seeds if seeds else text
+
+
+def seeds_table(index: dict) -> str:
+    """The "Over training seeds" table of the groups with >= 2 entries on one protocol ("" if none)."""
+    groups: dict = {}
+    for e in index["results"]:
+        if e.get("group"):
+            groups.setdefault((e["protocol"], e["group"]), []).append(e)
+    groups = {key: sorted(g, key=lambda e: (e.get("train_seed") is None, e.get("train_seed") or 0))
+              for key, g in groups.items() if len(g) >= 2}
+    if not groups:
+        return ""
+    import seed_report
+    rows = ["Over training seeds (tools/seed_report.py): steerability mean ± SE over training seeds (std / sqrt(seeds)); "
+            "Δ: paired difference to the reference group, over seeds (± SE over seeds) and over the (source, target, k) "
+            "cells with j != i (± SE over cells)", "",
+            "| group | protocol | seeds (train seeds) | steerability (j != i) | Δ over seeds | Δ over cells | "
+            "single-task (j = i, k = 0) |", "|---|---|---|---|---|---|---|"]
+    for protocol in dict.fromkeys(p for p, _ in groups):
+        names = [g for p, g in groups if p == protocol]
+        ref = index.get("reference") if index.get("reference") in names else names[0]
+        runs = {g: [seed_report.load_run(str(ROOT / e["summary"])) for e in groups[(protocol, g)]] for g in names}
+        seed_report.check_compatible([r for g in names for r in runs[g]])
+        for g in names:
+            seed_report.check_distinct(g, runs[g])
+            m = seed_report.method_stats(runs[g])
+            es = groups[(protocol, g)]
+            seeds = [e.get("train_seed") for e in es]
+            d = None if g == ref else seed_report.delta(runs[ref], runs[g])
+            ds, dc = (d or {}).get("over_seeds"), (d or {}).get("over_cells")
+            if ds and [e.get("train_seed") for e in groups[(protocol, ref)]] != seeds:
+                ds = None   # not the same training seeds: no pairing over seeds
+            st = m["single_task"]
+            rows.append("| " + " | ".join([
+                g + (" [oracle]" if any(e["oracle"] for e in es) else ""), protocol,
+                f"{len(es)} ({', '.join('?' if s is None else str(s) for s in seeds)})",
+                seed_report.fmt(m["steerability"]["mean"], m["steerability"]["se"]),
+                "reference" if g == ref else (seed_report.fmt(ds["mean"], ds["se"], "+") if ds else "—"),
+                "reference" if g == ref else (seed_report.fmt(dc["mean"], dc["se"], "+") + f" ({dc['cells']} cells)"
+                                              if dc["cells"] else "—"),
+                seed_report.fmt(st["mean"], st["se"]) if st else "—"]) + " |")
+    return "\n".join(rows) + "\n"
 
 
 def show_table(args) -> int:
@@ -165,6 +222,9 @@ def main(argv=None) -> int:
     a.add_argument("--label", required=True, help="the result's name in tables")
     a.add_argument("--method", required=True, help="how the checkpoint was made, in a few words")
     a.add_argument("--oracle", default=None, help="oracle reason (default: read from the checkpoint)")
+    a.add_argument("--group", default="", help="the method this checkpoint is one training seed of "
+                   "(default: '' = a single result)")
+    a.add_argument("--train-seed", type=int, default=None, help="its training seed (default: none)")
     sub.add_parser("check", help="verify every entry (exit 1 on a problem)")
     t = sub.add_parser("table", help="the headline table")
     t.add_argument("--write", default="", help="a markdown file to write it into (default: stdout)")

@@ -2,7 +2,7 @@
 
     build/resteer-sim --envs 8 --threads 2 &                      # any number of sims on the bus
     .venv/bin/python tools/srbc.py --eval results/base_quick --group pair --max-rollouts 3000 \\
-        --collect-checkpoint ckpt/base/policy --init ckpt/steergen_trial/policy --out runs/srbc
+        --collect-checkpoint ckpt/base/policy --init ckpt/steergen/policy --out runs/srbc
     # add --cmi results/cmi (a tools/cmi.py --out) for the low-CMI pool; --rounds 2 to iterate
 
 1. Select switch configurations (source i, target j, switch step k >= --min-k): pool "eval" =
@@ -92,6 +92,7 @@ class Args:
     policy: str = "serve"          # serve: start tools/serve_policy.py per round; bus: the one already running (1 round); or a command with {checkpoint} {lcm_url}
     train_data: str = "data/demos.rsd.zst:1,results/steergen/steergen.rsd.zst:3"  # co-training datasets PATH:WEIGHT,...
     srbc_weight: float = 15.0      # co-training weight of the SRBC set (demos : SteerGen : SRBC = 1 : 3 : 15)
+    train_mix: str = "frame"       # weights per frame (frame) or per-dataset shares (share): tools/train_bc.py --mix
     train_steps: int = 4000        # fine-tuning optimizer steps per round
     train_lr: float = 1e-4         # fine-tuning peak learning rate
     train_warmup: int = 200        # fine-tuning warm-up steps
@@ -142,6 +143,7 @@ class Args:
             for path, _ in train_bc.parse_data(self.train_data):
                 cli.in_file("--train-data", path)
         cli.nonneg("--srbc-weight", self.srbc_weight)
+        cli.choice("--train-mix", self.train_mix, ("frame", "share"))
         cli.positive("--train-steps", self.train_steps)
         cli.positive("--train-lr", self.train_lr)
         cli.nonneg("--train-warmup", self.train_warmup)
@@ -363,7 +365,7 @@ def finetune(args: Args, init: str, srbc_path: Path, out: Path) -> str:
     except (OSError, ValueError) as e:
         raise UserError(f"--init {init}: {e}") from None
     data = ",".join(x for x in (args.train_data, f"{srbc_path}:{args.srbc_weight:g}") if x)
-    ta = train_bc.Args(data=data, out=str(out), init=init, steps=args.train_steps, lr=args.train_lr,
+    ta = train_bc.Args(data=data, mix=args.train_mix, out=str(out), init=init, steps=args.train_steps, lr=args.train_lr,
                        warmup=min(args.train_warmup, args.train_steps), batch=args.train_batch,
                        threads=args.train_threads, hidden=model["model"]["hidden"], layers=model["model"]["layers"],
                        joint_vel=bool(model.get("info", {}).get("train", {}).get("joint_vel", False)),

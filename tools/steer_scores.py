@@ -352,6 +352,18 @@ class Args:
             raise cli.UserError(f"--checkpoints: {len(self.checkpoints.split(','))} for {len(self.summaries)} summaries")
 
 
+def load_summary(path: str) -> dict:
+    """An evaluation summary.json, or a UserError saying why not."""
+    from cli import UserError
+    try:
+        s = json.loads(open(path).read())
+    except (OSError, ValueError) as e:
+        raise UserError(f"cannot read {path}: {e}") from None
+    if s.get("format") != "resteer-eval-summary":
+        raise UserError(f"{path} is not an evaluation summary")
+    return s
+
+
 def labelled(p: str) -> tuple[str, str]:
     """(label, path) of a [LABEL=]summary.json argument; no label: the summary's directory name."""
     label, eq, rest = p.partition("=")
@@ -420,12 +432,7 @@ def main(args: Args) -> int:
     for p, ck in zip(args.summaries, ckpts):
         label, p = labelled(p)
         names.append(label)
-        try:
-            s = json.loads(open(p).read())
-        except (OSError, ValueError) as e:
-            raise UserError(f"cannot read {p}: {e}") from None
-        if s.get("format") != "resteer-eval-summary":
-            raise UserError(f"{p} is not an evaluation summary")
+        s = load_summary(p)
         loaded.append(s)
         rates.append(cell_rates(s, p))
         ck = ck or checkpoint_of(s)

@@ -7,7 +7,8 @@ r"""Behaviour cloning of the flow-matching chunk policy (policy/model.py) on dat
 Co-training: --data is PATH[:WEIGHT],... (weight 1 if omitted). Every training example is an
 i.i.d. draw in which frame f of dataset i has probability w_i / sum_j (w_j N_j) (N_j = frames of
 dataset j), so dataset i's total share is w_i N_i / sum_j w_j N_j: a weight is a per-frame
-multiplier, not a per-dataset share. Target of frame s: actions s..s+9 of its episode; past the
+multiplier, not a per-dataset share. --mix share makes the weights per-dataset shares instead:
+dataset i is drawn with probability w_i / sum_j w_j whatever its size. Target of frame s: actions s..s+9 of its episode; past the
 episode end the chunk is padded (--pad hold: zero motion, the last gripper command kept; --pad
 repeat: the last action repeated). AdamW, linear warm-up then cosine decay to lr*min_lr_ratio,
 EMA of the weights (saved as the policy). Deterministic: torch.manual_seed(seed) for the init,
@@ -52,6 +53,7 @@ RUNTIME = ("out", "stop_at", "ckpt_every", "progress")   # do not change the res
 @dataclass
 class Args:
     data: str = ""              # dataset files with co-training weights: a.rsd.zst:1,b.rsd.zst:3
+    mix: str = "frame"          # frame: a weight multiplies each frame's probability; share: weights are per-dataset shares
     out: str = ""               # output directory (policy/, state-*/, loss.csv, loss.png)
     steps: int = 28000          # optimizer steps (~13 min at 1 thread on the 2-core box)
     batch: int = 256            # examples per step
@@ -81,6 +83,7 @@ class Args:
             cli.in_file("--data", path)
         cli.choice("--t-dist", self.t_dist, ("beta", "uniform"))
         cli.choice("--pad", self.pad, ("hold", "repeat"))
+        cli.choice("--mix", self.mix, ("frame", "share"))
         for name in ("steps", "batch", "hidden", "layers", "ckpt_every", "lr"):
             cli.positive("--" + name.replace("_", "-"), getattr(self, name))
         cli.in_range("--threads", self.threads, 1, 256)
@@ -114,6 +117,19 @@ def frame_probabilities(sizes, weights) -> np.ndarray:
     """Per-dataset probability of ONE frame: w_i / sum_j (w_j N_j)."""
     n, w = np.asarray(sizes, np.float64), np.asarray(weights, np.float64)
     return w / float(np.sum(w * n))
+
+
+def apply_mix(infos: list[dict], mix: str) -> None:
+    """--mix share: record each dataset's share w_i / sum w and the per-frame weight that gives it."""
+    if mix == "share":
+        total = sum(d["weight"] for d in infos)
+        for d in infos:
+            d["share"], d["frame_weight"] = d["weight"] / total, d["weight"] / total / d["frames"]
+
+
+def frame_weight(info: dict) -> float:
+    """A dataset's per-frame weight: its --data weight, or with --mix share the one giving its share."""
+    return info.get("frame_weight", info["weight"])
 
 
 def chunk_index(episode: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
@@ -171,7 +187,7 @@ class Sampler:
 
     def __init__(self, infos):
         n = np.array([d["frames"] for d in infos], np.float64)
-        share = frame_probabilities(n, [d["weight"] for d in infos]) * n
+        share = frame_probabilities(n, [frame_weight(d) for d in infos]) * n
         self.cdf, self.n = np.cumsum(share), n.astype(np.int64)
         self.off = np.r_[0, np.cumsum(self.n)[:-1]]
 
@@ -242,8 +258,8 @@ def save_state(out, step, a, pol, ema, opt, rng, losses, wall, infos, init_info=
 def main(a: Args) -> int:
     if not a.out:
         raise cli.UserError("--out is required")
-    if a.t_dist not in ("beta", "uniform") or a.pad not in ("hold", "repeat"):
-        raise cli.UserError("--t-dist must be beta|uniform and --pad hold|repeat")
+    if a.t_dist not in ("beta", "uniform") or a.pad not in ("hold", "repeat") or a.mix not in ("frame", "share"):
+        raise cli.UserError("--t-dist must be beta|uniform, --pad hold|repeat and --mix frame|share")
     if min(a.steps, a.batch, a.ckpt_every, a.threads) < 1 or a.warmup < 0:
         raise cli.UserError("--steps, --batch, --ckpt-every and --threads must be >= 1")
     torch.set_num_threads(a.threads)
@@ -251,8 +267,9 @@ def main(a: Args) -> int:
     specs = parse_data(a.data)
     cfg0 = pm.ModelConfig(hidden=a.hidden, layers=a.layers)
     feats, acts, cidx, pads, texts, ftext, infos = load_data(specs, cfg0.horizon, a.joint_vel)
+    apply_mix(infos, a.mix)
     sampler = Sampler(infos)
-    probs = frame_probabilities([d["frames"] for d in infos], [d["weight"] for d in infos])
+    probs = frame_probabilities([d["frames"] for d in infos], [frame_weight(d) for d in infos])
     wf = np.repeat(probs, [d["frames"] for d in infos])[:, None]    # stats of the training mix
     mean = (wf * feats).sum(0) / wf.sum()
     std = np.sqrt((wf * (feats - mean) ** 2).sum(0) / wf.sum())
