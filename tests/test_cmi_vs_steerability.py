@@ -11,24 +11,28 @@ from cli import UserError
 
 ROOT = Path(__file__).resolve().parents[1]
 
-RUNS = {"base": ("base", "base_quick_n05"), "SteerGen": ("steergen", "steergen_ft_quick_n05"),
-        "ReSteer": ("resteer", "resteer_quick_n05")}
+RUNS = {"base": ("base", 0.251), "SteerGen": ("steergen", 0.30), "ReSteer": ("resteer", 0.42)}
+PROTOCOL = {"quick": True, "switch_steps": [0, 20, 40, 60, 80], "repeats": 10, "step_limit": 300,
+            "sources": "all", "targets": "all"}
 
 
 def evals(tmp_path):
-    """Each committed checkpoint with its committed quick-protocol summary in an eval directory."""
+    """Each committed checkpoint with a quick-protocol tools/evaluate.py summary in an eval directory
+    (the fields this tool reads; the committed summaries moved with the results reorganisation)."""
     runs = []
-    for label, (ck, summ) in RUNS.items():
+    for label, (ck, score) in RUNS.items():
         d = tmp_path / "eval" / label
         d.mkdir(parents=True)
-        shutil.copy(ROOT / "docs" / "results" / f"{summ}_summary.json", d / "summary.json")
+        (d / "summary.json").write_text(json.dumps({
+            "config": dict(PROTOCOL), "steerability_score": score, "steerability_score_se": 0.02,
+            "score_by_switch_step": {"0": 0.8, "20": score}}))
         runs.append(f"{label}={ROOT / 'ckpt' / ck / 'policy'}:{d}")
     return runs
 
 
-def args(tmp_path, runs):
+def args(tmp_path, runs, **kw):
     return h2.Args(runs=",".join(runs), states=str(ROOT / "data" / "demos"), episodes_per_task=1, steps="0:20:10",
-                   samples=8, threads=1, out=str(tmp_path / "h2"))
+                   samples=8, threads=1, out=str(tmp_path / "h2"), **kw)
 
 
 def test_pearson_over_checkpoints_and_reuse(tmp_path, capsys):
@@ -48,11 +52,34 @@ def test_pearson_over_checkpoints_and_reuse(tmp_path, capsys):
     assert (tmp_path / "h2" / "cmi_vs_steerability.png").stat().st_size > 1000
     saved = json.loads((tmp_path / "h2" / "h2.json").read_text())
     assert saved["pearson_r"] == res["pearson_r"] and saved["config"]["steps"] == "0:20:10"
-    assert "Pearson r (CMI vs steerability, 3 checkpoints)" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "Pearson r (CMI vs steerability, 3 checkpoints)" in out
+    assert "| ÷ log L |" in out and "| ÷ H(A|s) |" in out and "| raw I(A;L|s), nats |" in out
+    # the three variants: r, its bootstrap interval, Spearman rho, n
+    corr = res["correlations"]
+    assert set(corr) == {"cmi", "cmi_normalized", "cmi_normalized_entropy"}
+    assert corr["cmi_normalized"]["pearson_r"] == res["pearson_r"]
+    overall = [json.loads((tmp_path / "h2" / f"cmi_{lb}" / "cmi_summary.json").read_text())["overall"] for lb in RUNS]
+    assert [r["cmi_raw"] for r in rows] == [o["cmi"] for o in overall]
+    assert [r["cmi_normalized_entropy"] for r in rows] == [o["cmi_normalized_entropy"] for o in overall]
+    for key, v in corr.items():
+        assert v["n"] == 3 and v["bootstrap"]["resamples"] == 2000
+        x = [r[v["row_key"]] for r in rows]
+        assert v["pearson_r"] == pytest.approx(np.corrcoef(x, scores)[0, 1])
+        assert v["ci95"][0] - 1e-9 <= v["pearson_r"] <= v["ci95"][1] + 1e-9
+        assert 0 < v["bootstrap"]["skipped_zero_variance"] < 2000      # n = 3: ~1/9 of resamples are flat
+        assert v["spearman_rho"] in (-1.0, -0.5, 0.5, 1.0)
+    assert saved["correlations"] == json.loads(json.dumps(corr))
     # a re-run reuses every checkpoint's CMI (nothing resampled) and gives the same answer
     mtimes = [(tmp_path / "h2" / f"cmi_{lb}" / "cmi_summary.json").stat().st_mtime_ns for lb in RUNS]
     assert h2.main(args(tmp_path, runs))["pearson_r"] == res["pearson_r"]
     assert mtimes == [(tmp_path / "h2" / f"cmi_{lb}" / "cmi_summary.json").stat().st_mtime_ns for lb in RUNS]
+    # another noise scale is another CMI: recomputed (not reused), recorded in each config
+    res2 = h2.main(args(tmp_path, runs, noise_scale=0.5, bootstrap=0))
+    cfgs = [json.loads((tmp_path / "h2" / f"cmi_{lb}" / "cmi_summary.json").read_text())["config"] for lb in RUNS]
+    assert [c["noise_scale"] for c in cfgs] == [0.5] * 3
+    assert [r["cmi"] for r in res2["runs"]] != cmis
+    assert res2["correlations"]["cmi"]["ci95"] is None and res2["config"]["noise_scale"] == 0.5
 
 
 def test_bad_runs_are_clear_errors(tmp_path):

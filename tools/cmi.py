@@ -50,6 +50,7 @@ class Args:
     instructions_from: str = ""   # checkpoint dir whose instruction list to use if no SIM_INFO
     steps: str = "0:100:5"        # switch steps as start:stop:stride
     samples: int = 32             # chunks per instruction and state (N)
+    noise_scale: float = 1.0      # flow's initial noise x this (in-process; rollouts: serve_policy.py default 0.5)
     seed: int = 0                 # sampling seeds derive from (seed, layout seed, step)
     feature: str = "endpoint"     # endpoint | endpoint_grip | first_action | flat
     estimator: str = "loo_shared"  # loo_shared | loo_fixed | paper
@@ -77,6 +78,7 @@ class Args:
         cli.choice("--feature", self.feature, ce.FEATURES)
         cli.choice("--estimator", self.estimator, ce.ESTIMATORS)
         cli.in_range("--samples", self.samples, 2, 4096)   # the policy's sample-request limit
+        check_noise_scale(self)
         cli.nonneg("--seed", self.seed)
         if not 0 < self.low_fraction <= 1:
             raise UserError(f"--low-fraction must be in (0, 1], got {self.low_fraction}")
@@ -86,6 +88,18 @@ class Args:
         cli.positive("--request-timeout-s", self.request_timeout_s)
         cli.in_range("--threads", self.threads, 1, 256)
         cli.out_dir("--out", self.out)
+
+
+def check_noise_scale(args: Args) -> None:
+    cli.nonneg("--noise-scale", args.noise_scale)
+    if not math.isfinite(args.noise_scale):
+        raise UserError(f"--noise-scale must be finite, got {args.noise_scale}")
+    # action_sample_request_t carries no noise scale and tools/serve_policy.py answers sample
+    # requests at noise 1: a scaled request cannot be honoured over the bus
+    if args.via_bus and args.noise_scale != 1.0:
+        raise UserError(f"--noise-scale {args.noise_scale} needs in-process sampling (--checkpoint): "
+                        "action_sample_request_t has no noise-scale field and tools/serve_policy.py "
+                        "answers sample requests at noise 1")
 
 
 def state_seed(seed: int, o) -> int:
@@ -117,7 +131,9 @@ class Sampler:
         n = self.args.samples
         if not self.args.via_bus:
             try:
-                return self.backend.samples(o, instructions, n, seed)
+                if self.args.noise_scale == 1.0:     # bit-identical to the unscaled sampler
+                    return self.backend.samples(o, instructions, n, seed)
+                return self.scaled(o, instructions, n, seed)
             except ValueError as e:
                 raise UserError(f"sampling failed: {e}") from None
         r = action_sample_request_t()
@@ -136,6 +152,18 @@ class Sampler:
             raise UserError(f"policy {rep.responder} could not sample: {rep.error}")
         return np.asarray(rep.actions, np.float32).reshape(rep.n_instructions, rep.n_samples,
                                                           rep.horizon, rep.dim)
+
+    def scaled(self, o, instructions: list[str], n: int, seed: int) -> np.ndarray:
+        """LocalBackend.samples with the flow's initial noise x noise_scale: the same draw that
+        model.sample(seed=seed) makes (one generator seeded with `seed`, shape (L, n, H*A)),
+        scaled, as LocalBackend.chunks does for rollouts."""
+        b, torch = self.backend, self.backend.torch
+        feats = np.repeat(b.features([o]), len(instructions), axis=0)
+        tokens = b.model.tokenize(instructions)
+        h, a = b.shape
+        g = torch.Generator().manual_seed(int(seed))
+        noise = torch.randn(len(instructions), n, h * a, generator=g) * self.args.noise_scale
+        return b.model.sample(feats, tokens, n=n, noise=noise)
 
 
 class States:
@@ -167,6 +195,7 @@ def score(o, instructions, sampler, args: Args) -> dict:
            "step": o.step, "seed": seed}
     rec.update({k: est[k] for k in ("H_pooled", "H_cond", "H_cond_per_instruction",
                                      "cmi_per_instruction", "cmi", "cmi_normalized")})
+    rec["cmi_normalized_entropy"] = est.get("cmi_normalized_entropy")   # I / H(A|s); None if H <= 0
     rec["cmi_over_H_pooled"] = est.get("cmi_over_H_pooled")
     rec["bandwidth"] = est.get("bandwidth")
     return rec, t1 - t0, t2 - t1
@@ -206,6 +235,10 @@ def collect(args: Args, states: States, bus: Bus | None):
 def summarize(recs: list[dict], instructions: list[str], args: Args) -> tuple[dict, list, dict]:
     n_l = len(instructions)
     m = lambda xs: float(np.mean(xs)) if len(xs) else None  # noqa: E731
+
+    def ent(rs):   # mean I / H(A|s) over the states where it is defined (H(A|s) > 0), and the rest
+        v = [r["cmi_normalized_entropy"] for r in rs if r.get("cmi_normalized_entropy") is not None]
+        return {"cmi_normalized_entropy": m(v), "cmi_normalized_entropy_undefined": len(rs) - len(v)}
     cells = [{"source": r["source"], "target": t, "step": r["step"], "episode_id": r["episode_id"],
               "layout_seed": r["layout_seed"], "sim_id": r["sim_id"], "env_id": r["env_id"],
               "cmi": r["cmi_per_instruction"][t]} for r in recs for t in range(n_l)]
@@ -215,6 +248,7 @@ def summarize(recs: list[dict], instructions: list[str], args: Args) -> tuple[di
         rs = [r for r in recs if r["source"] == s]
         per_src[str(s)] = {"instruction": instructions[s] if 0 <= s < n_l else None, "states": len(rs),
                            "cmi": m([r["cmi"] for r in rs]), "cmi_normalized": m([r["cmi_normalized"] for r in rs]),
+                           **ent(rs),
                            "cell_mean_incl_same_task": m([c["cmi"] for c in cells if c["source"] == s]),
                            "cell_mean_excl_same_task": m([c["cmi"] for c in cross if c["source"] == s])}
     per_step = {str(k): {"cmi": m([r["cmi"] for r in recs if r["step"] == k]),
@@ -238,7 +272,7 @@ def summarize(recs: list[dict], instructions: list[str], args: Args) -> tuple[di
                for c, a, b in zip(cross, w, w_state)]
     summary = {"per_source_task": per_src, "per_step": per_step, "per_target": per_tgt,
                "overall": {"states": len(recs), "cmi": m([r["cmi"] for r in recs]),
-                           "cmi_normalized": m([r["cmi_normalized"] for r in recs]),
+                           "cmi_normalized": m([r["cmi_normalized"] for r in recs]), **ent(recs),
                            "cell_mean_incl_same_task": m([c["cmi"] for c in cells]),
                            "cell_mean_excl_same_task": m([c["cmi"] for c in cross])}}
     return summary, low, {"shaping": "g(c) = exp(-max(c, 0) / tau)", "tau": tau, "cells": weights}
@@ -301,6 +335,7 @@ def main(args: Args) -> int:
         raise UserError(f"--feature one of {ce.FEATURES}, --estimator one of {ce.ESTIMATORS}")
     if args.samples < 2:
         raise UserError("--samples must be >= 2")
+    check_noise_scale(args)
     steps = set(cli.slice_steps("--steps", args.steps))
     bus = Bus(args.lcm_url) if (args.listen or args.via_bus) else None
     fb_src = args.instructions_from or args.checkpoint
@@ -348,10 +383,12 @@ def main(args: Args) -> int:
     if args.plots:
         plots(recs, low, instructions, args.out)
     f = lambda x: "-" if x is None else f"{x:.3f}"  # noqa: E731
-    print("| source task | states | CMI | normalized | mean CMI(s, l), l != source |\n|---|---|---|---|---|")
+    print("| source task | states | CMI | ÷ log L | ÷ H(A|s) | mean CMI(s, l), l != source |\n"
+          "|---|---|---|---|---|---|")
     for s, v in summary["per_source_task"].items():
+        und = f" ({v['cmi_normalized_entropy_undefined']} undef.)" if v["cmi_normalized_entropy_undefined"] else ""
         print(f"| {s} {v['instruction']} | {v['states']} | {f(v['cmi'])} | {f(v['cmi_normalized'])} | "
-              f"{f(v['cell_mean_excl_same_task'])} |")
+              f"{f(v['cmi_normalized_entropy'])}{und} | {f(v['cell_mean_excl_same_task'])} |")
     print(f"cmi: {len(recs)} states, {len(low)} low-CMI tuples -> {args.out} "
           f"(sampling {t_sample:.1f} s, estimating {t_est:.1f} s)", file=sys.stderr)
     return 0

@@ -6,7 +6,17 @@
 
 Samples are shaped (L, N, d): N samples for each of L instructions at one state (equal counts).
 Every estimator returns {H_pooled, H_cond, H_cond_per_instruction (L,), cmi_per_instruction (L,),
-cmi, cmi_normalized, ...}; entropies in nats. docs/cmi.md has the formulas and the bias study.
+cmi, cmi_normalized, cmi_normalized_entropy, ...}; entropies in nats. docs/cmi.md has the formulas
+and the bias study.
+
+Two normalisations: `cmi_normalized` = cmi / log L (loo_*: the maximum of I(A;L|s) for L
+equiprobable instructions) and `cmi_normalized_entropy` = cmi / H(A|s), the paper's normalised
+variant (eq. "norm-cmi"), with H(A|s) = `H_pooled`, the language-marginalised action entropy that
+the estimator already computes from the same samples (loo_*: -mean_{l,i} log p(a_li), p the
+mixture of the L leave-one-out conditional KDEs; paper: its pooled-set entropy). H(A|s) is a
+differential entropy: it has no fixed sign (it shifts by sum_d log c_d when the features are
+scaled by c), so the ratio is reported only where H(A|s) > 0 and is None otherwise
+(`entropy_ratio`); callers count those.
 
 - `loo_shared` (default, consistent): features scaled per dimension by the pooled
   within-instruction std (constant dimensions dropped); ONE Gaussian-kernel bandwidth for every
@@ -72,6 +82,13 @@ def _check(x) -> np.ndarray:
     return x
 
 
+def entropy_ratio(cmi: float, h_marginal: float | None) -> float | None:
+    """cmi / H(A|s) where H(A|s) > 0, else None (undefined: a non-positive differential entropy)."""
+    if h_marginal is None or not math.isfinite(h_marginal) or h_marginal <= 0:
+        return None
+    return float(cmi) / float(h_marginal)
+
+
 # ---------------------------------------------------------------------------- loo_shared
 def scales(x: np.ndarray) -> np.ndarray:
     """Per-dimension scale of (L, N, d) samples: the pooled within-instruction std, floored at
@@ -106,7 +123,7 @@ def loo_shared(samples, bandwidth: float | None = None, adapt: float = 1.0) -> d
     if not keep.any():                   # every sample identical: the instruction changes nothing
         return {"H_pooled": None, "H_cond": None, "H_cond_per_instruction": [None] * n_l,
                 "cmi_per_instruction": [0.0] * n_l, "cmi": 0.0, "cmi_normalized": 0.0,
-                "cmi_over_H_pooled": None, "bandwidth": None, "dims_used": 0,
+                "cmi_normalized_entropy": None, "cmi_over_H_pooled": None, "bandwidth": None, "dims_used": 0,
                 "estimator": "loo_shared"}
     flat = x.reshape(n_l * n, -1)[:, keep]
     z = (flat - flat.mean(axis=0)) / s[keep]
@@ -142,6 +159,7 @@ def loo_shared(samples, bandwidth: float | None = None, adapt: float = 1.0) -> d
     cmi = float(min(max(per_l.mean(), 0.0), log_l))
     return {"H_pooled": h_pooled, "H_cond": h_cond, "H_cond_per_instruction": h_cond_l.tolist(),
             "cmi_per_instruction": per_l.tolist(), "cmi": cmi, "cmi_normalized": cmi / log_l,
+            "cmi_normalized_entropy": entropy_ratio(cmi, h_pooled),
             "cmi_over_H_pooled": cmi / h_pooled if h_pooled > 0 else None,
             "bandwidth": h, "kernel_width_per_instruction": (h * rel).tolist(),
             "dims_used": int(dim), "estimator": "loo_shared"}
@@ -171,6 +189,7 @@ def paper(samples) -> dict:
             "H_cond_per_instruction": h_l.astype(float).tolist(),
             "cmi_per_instruction": per_l.astype(float).tolist(), "cmi": float(cmi),
             "cmi_normalized": float(cmi / h_pooled) if h_pooled > 0 else 0.0,
+            "cmi_normalized_entropy": entropy_ratio(float(cmi), float(h_pooled)),
             "estimator": "paper"}
 
 
