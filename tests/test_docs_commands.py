@@ -154,7 +154,7 @@ RUN = {   # README command -> the scenario below that runs it
     ".venv/bin/python tools/log_to_dataset.py data/demos --out data/demos.rsd.zst": "offline",
     ".venv/bin/python tools/dataset.py data/demos.rsd.zst": "offline",
     ".venv/bin/python tools/steer_scores.py results/base/summary.json results/other/summary.json": "offline",
-    ".venv/bin/python tools/cmi.py --log data/demos/put_bowl_on_plate/003000.lcmlog.zst "
+    ".venv/bin/python tools/cmi.py --log data/demos/open_middle_drawer/000000.lcmlog.zst "
     "--checkpoint ckpt/base/policy --out results/cmi": "offline",
     ".venv/bin/python tools/serve_policy.py --checkpoint ckpt/droid/policy": "policies",
     ".venv/bin/python tools/serve_policy.py --checkpoint ckpt/base/policy &": "policies",
@@ -272,12 +272,9 @@ def scenario_offline(tmp_path):
             {"results/base/summary.json": str(quick / "base" / "summary.json"),
              "results/other/summary.json": str(quick / "ReSteer" / "summary.json")})
     assert "steerability" in r.stdout
-    # README's log is step 1's (collect_demos, SLOW) unless bundled; the clone bundles open_middle_drawer's
-    cmd = (".venv/bin/python tools/cmi.py --log data/demos/put_bowl_on_plate/003000.lcmlog.zst "
-           "--checkpoint ckpt/base/policy --out results/cmi")
-    log = "data/demos/put_bowl_on_plate/003000.lcmlog.zst"
-    bundled = log if (ROOT / log).exists() else "data/demos/open_middle_drawer/000000.lcmlog.zst"
-    ran(cmd, {log: bundled}, out=tmp_path / "cmi", timeout=60)
+    # README's log is one of the demo logs the clone bundles
+    ran(".venv/bin/python tools/cmi.py --log data/demos/open_middle_drawer/000000.lcmlog.zst "
+        "--checkpoint ckpt/base/policy --out results/cmi", out=tmp_path / "cmi", timeout=60)
     assert json.loads((tmp_path / "cmi" / "cmi_summary.json").read_text())
 
 

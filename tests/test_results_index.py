@@ -52,6 +52,7 @@ def test_every_result_number_in_the_readme_and_results_page_is_indexed():
                           for e in (a, b))
                 d, se, _ = steer_scores.paired(ra, rb, lambda key: key[0] != key[1])
                 known |= {f"{abs(d):.3f}", f"{abs(d):.2f}", f"{se:.3f}"}
+    known |= set(NUMBER.findall(results_index.table(index)))   # the over-seeds table: computed from the index
     for doc in (ROOT / "README.md", ROOT / "docs" / "results.md"):
         text = re.sub(r"`[^`]*`", "", doc.read_text())   # code spans: paths, commands, versions
         stray = sorted({n for n in NUMBER.findall(text) if n not in known})

@@ -10,7 +10,8 @@ when a scripted expert or simulator state helped make the training data, with th
 checkpoint and its weights' sha256, protocol, evaluation seed and layout purpose, the summary and
 the rollouts (zstd JSON lines), all committed. `add DIR` copies DIR/summary.json and
 DIR/rollouts.jsonl (compressed) under docs/results/<protocol>/<label>/ and records the entry from
-the summary's provenance; `check` fails (exit 1) if a file is missing, a summary's policy sha256
+the summary's provenance (`--checkpoint` names where the measured weights are kept if they moved);
+`check` fails (exit 1) if a file or the checkpoint is missing, a summary's policy sha256
 differs from the entry's or from the checkpoint's weights, the rollouts do not give the summary's
 count, or two entries of one checkpoint, protocol and seed disagree.
 
@@ -84,11 +85,16 @@ def add(args) -> int:
     write_atomic(dest / "rollouts.jsonl.zst", zstandard.ZstdCompressor(level=19).compress(rollouts))
     for png in sorted(src.glob("*.png")):
         write_atomic(dest / png.name, png.read_bytes())
+    checkpoint = policy["checkpoint"]
+    if args.checkpoint:      # the measured weights, copied to where they are kept (e.g. ckpt/NAME/policy)
+        if cli.weights_sha256(cli.checkpoint("--checkpoint", args.checkpoint)) != policy["weights_sha256"]:
+            raise UserError(f"--checkpoint {args.checkpoint}: not the weights {src}/summary.json measured")
+        checkpoint = args.checkpoint
     import steer_scores
-    oracle = steer_scores.oracle_of(policy["checkpoint"]) if args.oracle is None else args.oracle
+    oracle = steer_scores.oracle_of(checkpoint) if args.oracle is None else args.oracle
     entry = {
         "label": args.label, "method": args.method, "oracle": bool(oracle), "oracle_reason": oracle or "",
-        "checkpoint": policy["checkpoint"], "weights_sha256": policy["weights_sha256"],
+        "checkpoint": checkpoint, "weights_sha256": policy["weights_sha256"],
         "backend": policy.get("backend"), "noise_scale": policy.get("noise_scale"),
         "protocol": protocol, "eval_seed": prov.get("seed"),
         "layout_purpose": summary.get("config", {}).get("layout_purpose", "eval"),
@@ -124,7 +130,9 @@ def check(args) -> int:
         if pol.get("weights_sha256") != e["weights_sha256"]:
             problems.append(f"{name}: the summary's policy sha256 is not the entry's")
         w = ROOT / e["checkpoint"]
-        if w.exists() and cli.weights_sha256(str(w)) != e["weights_sha256"]:
+        if not w.exists():
+            problems.append(f"{name}: its checkpoint {e['checkpoint']} is not in the repository")
+        elif cli.weights_sha256(str(w)) != e["weights_sha256"]:
             problems.append(f"{name}: {e['checkpoint']} has other weights than the ones measured")
         if len(read_rollouts(ROOT / e["rollouts"])) != s["num_rollouts"]:
             problems.append(f"{name}: the rollouts do not give the summary's {s['num_rollouts']}")
@@ -221,6 +229,8 @@ def main(argv=None) -> int:
     a.add_argument("dir", help="an evaluate.py --out directory (summary.json, rollouts.jsonl)")
     a.add_argument("--label", required=True, help="the result's name in tables")
     a.add_argument("--method", required=True, help="how the checkpoint was made, in a few words")
+    a.add_argument("--checkpoint", default="", help="where the measured checkpoint is kept, if it moved "
+                   "since (its weights must be the measured ones; default: the summary's)")
     a.add_argument("--oracle", default=None, help="oracle reason (default: read from the checkpoint)")
     a.add_argument("--group", default="", help="the method this checkpoint is one training seed of "
                    "(default: '' = a single result)")
