@@ -297,6 +297,17 @@ def scenario_policies(tmp_path):
                      "the base policy to run the episode", 20)
 
 
+@contextmanager
+def piped(argv: list[str]):
+    """A README command with its output piped to the test; killed on the way out."""
+    p = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        yield p
+    finally:
+        p.kill()
+        p.wait()
+
+
 def scenario_steer(tmp_path):
     """The expert drives; inject --at-step K and --schedule switch at their steps. Each episode is held at
     its start (lock-step, no policy yet) until the injector has published, then the expert runs it."""
@@ -309,31 +320,21 @@ def scenario_steer(tmp_path):
     with started("build/resteer-sim --envs 8 --threads 2 &", lcm_url=url, sim_id=sid) as s:
         sim = sim_client(url, sid, s)
         sim.reset(0, seed=2, instruction="open the middle drawer of the cabinet", step_limit=50, episode_id=1)
-        p = subprocess.Popen(argv_of(inject, lcm_url=url), cwd=ROOT, stdout=subprocess.PIPE,
-                             stderr=subprocess.PIPE, text=True)
-        try:
+        with piped(argv_of(inject, lcm_url=url)) as p:
             wait_line(p, "inject: waiting for step 40 on readme-sim/0")
             with started(expert, lcm_url=url):
                 out, err = p.communicate(timeout=30)
-        finally:
-            p.kill()
-            p.wait()
         assert p.returncode == 0, err
         assert [json.loads(x) for x in out.splitlines()] == [
             dict(sim_id=sid, env=0, step=40, instruction="put the bowl on the plate")]
         sent = []
         sim.bus.subscribe(INSTRUCTION, instruction_t, lambda ch, m: sent.append(m))
-        p = subprocess.Popen(argv_of(schedule, {"chain.json": str(chain)}, lcm_url=url, timeout_s=30), cwd=ROOT,
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        try:
+        with piped(argv_of(schedule, {"chain.json": str(chain)}, lcm_url=url, timeout_s=30)) as p:
             wait_line(p, "inject: following readme-sim/0 through")
             sim.reset(0, seed=2, instruction="open the middle drawer of the cabinet", step_limit=50, episode_id=2)
             sim.wait(lambda: sent, "the schedule's instruction", 10)
             with started(expert, lcm_url=url):
                 out, err = p.communicate(timeout=30)
-        finally:
-            p.kill()
-            p.wait()
         assert p.returncode == 0, err
         fired = [json.loads(x) for x in out.splitlines()]
         assert [(f["entry"], f["step"], f["instruction"]) for f in fired] == [(0, 30, "turn on the stove")]
