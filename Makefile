@@ -27,7 +27,7 @@ endif
 # netns wrapper: private loopback with a multicast route, so udpm traffic never leaves the host
 NETNS := unshare --net sh -c 'ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec "$$@"' sh
 
-.PHONY: all deps test demo demo-scripted bench resteer resteer-full data clean
+.PHONY: all deps test demo demo-scripted bench resteer resteer-full data clean ray
 all: $(SIM) $(BUILD)/zero-client $(BUILD)/decode-check $(BUILD)/.pyready
 
 deps: $(BUILD)/.apt $(VENV)/.ready
@@ -86,6 +86,29 @@ $(BUILD)/decode-check: tests/decode_check.cc $(BUILD)/.lcmgen $(BUILD)/.apt
 
 test: all
 	$(NETNS) $(PY) -m pytest -q tests
+
+# optional: Ray for tools/ray_eval.py (shards as Ray tasks; tests/test_ray.py skips without it); not part of all/test
+RAY_VERSION := 2.60.0
+ray: $(VENV)/.ready
+	$(PY) -m pip install -q --disable-pip-version-check ray==$(RAY_VERSION)
+
+# optional: the real lerobot (LeRobotDataset, its v2.1 -> v3.0 converter, pyarrow) for tools/export_lerobot.py and
+# tests/test_export_lerobot.py (skipped without it); never part of all/test. Its own venv: lerobot 0.6.1 needs
+# Python >= 3.12, torch < 2.12 and numpy < 2.3, the main venv has 3.11, torch 2.15, numpy 2.4. ~5 min, 5.4 GB
+# (PyPI's torch brings the CUDA libraries); docs/openpi.md.
+LEROBOT_VENV := .venv-lerobot
+LEROBOT_VERSION := 0.6.1
+.PHONY: lerobot
+lerobot: $(LEROBOT_VENV)/.ready
+$(LEROBOT_VENV)/.ready:
+	@py=$$(for p in $(LEROBOT_PY_BOOT) python3.13 python3.12 $(HOME)/.pyenv/versions/3.1[2-9]*/bin/python3; do \
+	  $$p -c 'import sys; assert sys.version_info >= (3, 12)' 2>/dev/null && { echo $$p; break; }; done); \
+	test -n "$$py" || { echo "make lerobot: needs Python >= 3.12 (set LEROBOT_PY_BOOT)" >&2; exit 1; }; \
+	test -x $(LEROBOT_VENV)/bin/python || $$py -m venv $(LEROBOT_VENV)
+	echo '*' > $(LEROBOT_VENV)/.gitignore   # never committed (as Python 3.13's venv does it)
+	$(LEROBOT_VENV)/bin/pip install -q --disable-pip-version-check "lerobot[dataset]==$(LEROBOT_VERSION)" zstandard==0.26.0
+	$(LEROBOT_VENV)/bin/pip install -q --disable-pip-version-check --no-deps openpi-client==0.1.2
+	@touch $@
 
 # the main job: quick-protocol steerability of the bundled base, ReSteer and ReSteer-X side by side
 demo: all

@@ -6,6 +6,7 @@ namespace resteer_channels {
 constexpr const char* OBS = "RESTEER_OBS";
 constexpr const char* ACTION = "RESTEER_ACTION";
 constexpr const char* INSTRUCTION = "RESTEER_INSTRUCTION";
+constexpr const char* INSTRUCTION2 = "RESTEER_INSTRUCTION2";  // instruction2_t: a switch with a queue mode
 constexpr const char* SIM_CMD = "RESTEER_SIM_CMD";
 constexpr const char* SIM_INFO = "RESTEER_SIM_INFO";
 constexpr const char* EVENT = "RESTEER_EVENT";

@@ -28,6 +28,7 @@
 #include "resteer/action_chunk_t.hpp"
 #include "resteer/event_t.hpp"
 #include "resteer/image_t.hpp"
+#include "resteer/instruction2_t.hpp"
 #include "resteer/instruction_t.hpp"
 #include "resteer/observation_t.hpp"
 #include "resteer/sim_command_t.hpp"
@@ -83,6 +84,7 @@ struct Pending {
   std::string text;
   int task;
   int at_step;
+  bool keep_queue;  // instruction2_t FINISH_CHUNK: the queued actions are executed after the switch
 };
 
 struct Env {
@@ -199,7 +201,8 @@ class Daemon {
 
   void apply_pending(Env& e);
 
-  void switch_instruction(Env& e, const std::string& text, int task);
+  // keep_queue (instruction2_t FINISH_CHUNK): the env goes on executing its queued actions
+  void switch_instruction(Env& e, const std::string& text, int task, bool keep_queue = false);
 
   void update_success(Env& e);
 
@@ -230,7 +233,10 @@ class Daemon {
 
   void on_action(const lcm::ReceiveBuffer* rb, const std::string& ch);
 
-  void on_instruction(const lcm::ReceiveBuffer* rb, const std::string& ch);
+  void on_instruction(const lcm::ReceiveBuffer* rb, const std::string& ch);   // instruction_t: DROP_QUEUE
+  void on_instruction2(const lcm::ReceiveBuffer* rb, const std::string& ch);  // instruction2_t
+  // the one path of both: checks, then switches now or schedules (in.queue_at_switch checked here)
+  void instruct(const std::string& ch, const resteer::instruction2_t& in);
 
   void publish_info();
 

@@ -58,7 +58,7 @@ void Daemon::start_running(Env& e, int8_t type, const std::string& msg) {
 void Daemon::apply_pending(Env& e) {
   for (size_t i = 0; i < e.pending.size();) {
     if (e.pending[i].at_step <= e.step) {
-      switch_instruction(e, e.pending[i].text, e.pending[i].task);
+      switch_instruction(e, e.pending[i].text, e.pending[i].task, e.pending[i].keep_queue);
       e.pending.erase(e.pending.begin() + i);
     } else {
       i++;
@@ -66,13 +66,24 @@ void Daemon::apply_pending(Env& e) {
   }
 }
 
-void Daemon::switch_instruction(Env& e, const std::string& text, int task) {
+// keep_queue (FINISH_CHUNK) changes only what happens to the queue: the instruction, instruction_step
+// and the success bookkeeping switch here either way. A chunk answering an observation published
+// before the switch is then never queued by on_action: it carries the old instruction (not the one in
+// force), or, if the new text equals the old, it answers a step < instruction_step (lock-step: not the
+// current step; real time: no skip before instruction_step) -- except an answer to the step re-published
+// by a "now" switch to the same text, whose state and instruction are identical. A kept queue also
+// refuses every chunk until it has run out; the next observation with an empty queue carries the new
+// instruction, so the policy's next chunk is conditioned on it.
+void Daemon::switch_instruction(Env& e, const std::string& text, int task, bool keep_queue) {
   e.instruction = text;
   e.task = task;
   e.instruction_step = e.step;
-  e.queue.clear();
+  const size_t kept = keep_queue ? e.queue.size() : 0;
+  if (!keep_queue) e.queue.clear();
   std::fill(e.first_success.begin(), e.first_success.end(), -1);
-  event(e, event_t::INSTRUCTION_APPLIED, "instruction now '" + text + "'");
+  event(e, event_t::INSTRUCTION_APPLIED,
+        "instruction now '" + text + "'" +
+            (keep_queue ? ", finishing " + std::to_string(kept) + " queued actions" : std::string()));
 }
 
 void Daemon::update_success(Env& e) {
@@ -468,6 +479,25 @@ void Daemon::on_action(const lcm::ReceiveBuffer* rb, const std::string& ch) {
 void Daemon::on_instruction(const lcm::ReceiveBuffer* rb, const std::string& ch) {
   resteer::instruction_t in;
   if (!decode(rb, ch, in, "instruction_t")) return;
+  resteer::instruction2_t in2;  // instruction_t is instruction2_t with DROP_QUEUE
+  in2.utime = in.utime;
+  in2.sim_id = in.sim_id;
+  in2.env_id = in.env_id;
+  in2.episode_id = in.episode_id;
+  in2.text = in.text;
+  in2.apply_at_step = in.apply_at_step;
+  in2.source = in.source;
+  in2.queue_at_switch = resteer::instruction2_t::DROP_QUEUE;
+  instruct(ch, in2);
+}
+
+void Daemon::on_instruction2(const lcm::ReceiveBuffer* rb, const std::string& ch) {
+  resteer::instruction2_t in;
+  if (!decode(rb, ch, in, "instruction2_t")) return;
+  instruct(ch, in);
+}
+
+void Daemon::instruct(const std::string& ch, const resteer::instruction2_t& in) {
   if (!in.sim_id.empty() && in.sim_id != o_.sim_id) return;
   if (in.env_id != -1 && !env_ok(ch, in.env_id, -1)) return;
   int task = -1;
@@ -476,6 +506,13 @@ void Daemon::on_instruction(const lcm::ReceiveBuffer* rb, const std::string& ch)
     reject(ch, in.env_id, -1, "apply_at_step must be >= -1, got " + std::to_string(in.apply_at_step));
     return;
   }
+  if (in.queue_at_switch != resteer::instruction2_t::DROP_QUEUE &&
+      in.queue_at_switch != resteer::instruction2_t::FINISH_CHUNK) {
+    reject(ch, in.env_id, -1,
+           "queue_at_switch must be 0 (DROP_QUEUE) or 1 (FINISH_CHUNK), got " + std::to_string(in.queue_at_switch));
+    return;
+  }
+  const bool keep = in.queue_at_switch == resteer::instruction2_t::FINISH_CHUNK;
   for (auto& e : envs_) {
     if (in.env_id != -1 && e.id != in.env_id) continue;
     std::lock_guard<std::mutex> g(env_mu_[e.id]);
@@ -493,17 +530,17 @@ void Daemon::on_instruction(const lcm::ReceiveBuffer* rb, const std::string& ch)
                                " pending instructions");
       continue;
     }
-    if (e.status == sim_info_t::ENV_WARMUP) {
-      e.pending.push_back({in.text, task, at < 0 ? 0 : at});
-    } else if (at == -1 || at == e.step) {  // now: switch, drop the queue, re-publish this step
-      switch_instruction(e, in.text, task);
+    if (e.status == sim_info_t::ENV_WARMUP) {  // the queue is empty at step 0: both modes are the same
+      e.pending.push_back({in.text, task, at < 0 ? 0 : at, keep});
+    } else if (at == -1 || at == e.step) {  // now: switch, drop (or keep) the queue, re-publish this step
+      switch_instruction(e, in.text, task, keep);
       update_success(e);
       publish_obs(e, false);
     } else if (at < e.step) {
       reject(ch, e.id, -1,
              "apply_at_step " + std::to_string(at) + " already passed (env at step " + std::to_string(e.step) + ")");
     } else {
-      e.pending.push_back({in.text, task, at});
+      e.pending.push_back({in.text, task, at, keep});
     }
   }
 }

@@ -7,7 +7,8 @@
 // Many environments of one scene per process, stepped by a thread pool.
 // Protocol (docs/messages.md): RESTEER_SIM_CMD resets/restores/closes envs,
 // RESTEER_ACTION queues action chunks, RESTEER_INSTRUCTION switches the
-// instruction at an exact step (and drops the queue), RESTEER_OBS carries one
+// instruction at an exact step (and drops the queue), RESTEER_INSTRUCTION2 too,
+// dropping or finishing the queued actions as it says, RESTEER_OBS carries one
 // observation per env and step, RESTEER_EVENT episode starts/ends and
 // rejected input, RESTEER_SIM_INFO a 1 Hz heartbeat. Bad input never changes
 // an env: it gets one stderr line and a REJECTED_INPUT event.
@@ -104,6 +105,7 @@ bool Daemon::init() {
   sub(resteer_channels::SIM_CMD, &Daemon::on_command);
   sub(resteer_channels::ACTION, &Daemon::on_action);
   sub(resteer_channels::INSTRUCTION, &Daemon::on_instruction);
+  sub(resteer_channels::INSTRUCTION2, &Daemon::on_instruction2);
   std::fprintf(stderr, "resteer-sim: %s ready: scene %s, %d envs, %d threads, %s, nq %d nv %d\n",
                o_.sim_id.c_str(), o_.scene.c_str(), o_.envs, o_.threads,
                o_.realtime_hz > 0 ? "real-time" : "lock-step", m_->nq, m_->nv);

@@ -140,9 +140,9 @@ def well_formed(sim_id: str, n_envs: int, instructions: list[str], channels: lis
     every channel; forged heartbeats and events. None names a running episode of the real sim, so
     none may change what a real sim or policy does (an attacker who knows live ids needs the
     authenticated robot path)."""
-    from resteer import (action_chunk_t, action_sample_request_t, event_t, instruction_t,
+    from resteer import (action_chunk_t, action_sample_request_t, event_t, instruction2_t, instruction_t,
                          observation_t, physics_state_t, sim_command_t, sim_info_t)
-    from simbus import ACTION, EVENT, INSTRUCTION, OBS, SAMPLE_REQUEST, SIM_CMD, SIM_INFO
+    from simbus import ACTION, EVENT, INSTRUCTION, INSTRUCTION2, OBS, SAMPLE_REQUEST, SIM_CMD, SIM_INFO
     nan, inf = float("nan"), float("inf")
     unknown_episode = lambda: rng.choice([rng.randrange(1 << 40, 1 << 62), -rng.randrange(2, 1 << 40)])  # noqa: E731
     env = lambda: rng.choice([rng.randrange(n_envs), 99, -7, (1 << 31) - 1])  # noqa: E731
@@ -164,6 +164,11 @@ def well_formed(sim_id: str, n_envs: int, instructions: list[str], channels: lis
             m.text = rng.choice(instructions + ["fly to the moon", "", "x" * 3000])
             m.apply_at_step, m.source = rng.choice([-5, 0, 10 ** 9, (1 << 31) - 1]), rng.randrange(-128, 128)
             yield INSTRUCTION, m.encode()
+            m2 = instruction2_t()   # the same as instruction_t, with any queue mode (0, 1, or invalid)
+            for f in m.__slots__:
+                setattr(m2, f, getattr(m, f))
+            m2.queue_at_switch = rng.choice([0, 1, 2, -1, 127, -128])
+            yield INSTRUCTION2, m2.encode()
         elif k == 2:  # sim commands for real envs that are invalid, or for envs that do not exist
             c = _foreign(sample(sim_command_t, rng), rng)
             c.sim_id, c.request_id = sim_id, -rng.randrange(1, 1 << 40)

@@ -281,3 +281,69 @@ def test_from_switch_keeps_each_episodes_frames_from_its_instruction_change(tmp_
     res = subprocess.run([sys.executable, str(ROOT / "tools" / "dataset.py"), str(tmp_path / "junk.rsd.zst"),
                           "--from-switch", str(tmp_path / "x.rsd.zst")], capture_output=True, text=True)
     assert res.returncode != 0 and res.stderr.strip().startswith("error:") and len(res.stderr.strip().splitlines()) == 1
+
+
+# ---------------------------------------------------------------------------- camera frames (format 2)
+def with_images(events, drop_step=None):
+    """events plus, after each observation, its agentview JPEG frame (none for step drop_step)."""
+    from test_export_lerobot import image
+    out = []
+    for t, ch, data in events:
+        out.append((t, ch, data))
+        if ch == "RESTEER_OBS":
+            o = observation_t.decode(data)
+            if o.step != drop_step:
+                out.append((t + 1, "RESTEER_IMAGE_AGENTVIEW", image(o.episode_id, o.step, "agentview", env=o.env_id).encode()))
+    return out
+
+
+def test_images_are_stored_per_frame_and_plain_datasets_keep_their_bytes(tmp_path):
+    from test_export_lerobot import SIZE, pixel
+    plain, cam = tmp_path / "plain.lcmlog", tmp_path / "cam" / "a.lcmlog"
+    cam.parent.mkdir()
+    lcmlog.write(str(plain), sim_info() + episode(0) + episode(1, env=1))
+    lcmlog.write(str(cam), with_images(sim_info() + episode(0) + episode(1, env=1)))
+    a0, m0 = convert(tmp_path, [plain], "p.rsd.zst")
+    a1, m1 = convert(tmp_path, [cam], "c.rsd.zst")                     # images in the log, no --images
+    assert m0["format_version"] == m1["format_version"] == 1 and "images" not in m1 and not dataset.cameras(a1)
+    strip = lambda m: {k: v for k, v in m.items() if k not in ("files", "episode_files", "counts")}  # noqa: E731
+    assert strip(m0) == strip(m1) and all(np.array_equal(a0[k], a1[k]) for k in a0) and set(a0) == set(a1)
+    a2, m2 = convert(tmp_path, [cam], "i.rsd.zst", images=True)
+    assert m2["format_version"] == 2 and dataset.cameras(a2) == ["agentview"] and m2["options"]["images"]
+    assert m2["images"]["cameras"] == ["agentview"] and m2["images"]["size"] == {"agentview": [SIZE, SIZE]}
+    assert all(np.array_equal(a0[k], a2[k]) for k in a0)               # the other arrays are unchanged
+    assert len(a2["image_agentview_offset"]) == len(a2["step"]) + 1
+    for f in range(len(a2["step"])):                                    # frame f: its observation's image
+        img = dataset.image(a2, "agentview", f)
+        assert img.shape == (SIZE, SIZE, 3) and img.dtype == np.uint8
+        want = pixel(int(a2["episode_id"][a2["episode"][f]]), int(a2["step"][f]), "agentview")[0]
+        assert abs(int(img[:, :SIZE // 2].mean()) - want) <= 3
+    # deterministic; filters re-pack the frames' files
+    b = dataset.encode(a2, m2)
+    assert dataset.encode(*dataset.decode(b)) == b
+    keep = a2["step"] >= 3
+    k = dataset.keep_frames(a2, keep)
+    assert len(k["image_agentview_offset"]) == keep.sum() + 1
+    assert dataset.image_file(k, "agentview", 0) == dataset.image_file(a2, "agentview", int(np.argmax(keep)))
+    with pytest.raises(KeyError, match="no camera 'wrist'"):
+        dataset.image(a2, "wrist", 0)
+    # a frame without its camera frame drops the episode (one reason), a plain file still converts
+    lcmlog.write(str(cam), with_images(sim_info() + episode(0), drop_step=4))
+    res = subprocess.run([sys.executable, str(ROOT / "tools" / "log_to_dataset.py"), str(cam), "--images", "--out",
+                          str(tmp_path / "d.rsd.zst")], capture_output=True, text=True)
+    assert res.returncode == 1 and "without a 'agentview' camera frame (first: step 4" in res.stderr
+
+
+def test_a_newer_dataset_version_is_refused_and_version_1_loads(tmp_path):
+    arrays = {"step": np.arange(3, dtype=np.int32)}
+    b = dataset.encode(arrays, {})
+    assert dataset.decode(b)[1]["format_version"] == 1
+    import json as _json
+    import zipfile as _zip
+    import io as _io
+    import zstandard
+    raw = _io.BytesIO()
+    with _zip.ZipFile(raw, "w") as zf:
+        zf.writestr("meta.json", _json.dumps({"format": "resteer-dataset", "format_version": dataset.FORMAT_VERSION + 1}))
+    with pytest.raises(ValueError, match="newer than this reader"):
+        dataset.decode(zstandard.ZstdCompressor().compress(raw.getvalue()))

@@ -143,6 +143,14 @@ SLOW = {
     ".venv/bin/python tools/inject.py --schedule docs/droid_chain.json --env 0 &":
         "a chained long-horizon droid_kitchen episode (tests/test_droid_kitchen.py, tests/test_inject.py)",
     ".venv/bin/python tools/inject.py --interactive": "a person types (tests/test_inject.py drives it through tmux)",
+    ".venv/bin/python tools/compare_policies.py --checkpoints ckpt/base/policy --labels base --shard 0/2 "
+    "--private-port 7101 --out runs/shards/s0 &": "half the quick protocol, ~2 min (tests/test_shards.py runs tiny shards)",
+    ".venv/bin/python tools/compare_policies.py --checkpoints ckpt/base/policy --labels base --shard 1/2 "
+    "--private-port 7102 --out runs/shards/s1": "half the quick protocol, ~2 min (tests/test_shards.py runs tiny shards)",
+    ".venv/bin/python tools/merge_eval.py runs/shards/s0/base runs/shards/s1/base --out runs/merged/base":
+        "needs the two shards above (tests/test_shards.py merges tiny ones)",
+    "make ray && .venv/bin/python tools/ray_eval.py --checkpoint ckpt/base/policy --label base --shards 2 --out runs/ray":
+        "installs Ray, then the quick protocol in 2 Ray tasks (tests/test_ray.py runs a tiny grid)",
 }
 RUN = {   # README command -> the scenario below that runs it
     "build/resteer-sim --help": "sims",

@@ -61,7 +61,6 @@ def run_eval(url, out, **kw):
     args = evaluate.Args(out=str(out), lcm_url=url, **{**GRID, **kw})
     assert evaluate.main(args) == 0
     s = json.loads((out / "summary.json").read_text())
-    s["config"].pop("out"), s["config"].pop("lcm_url")
     return s
 
 

@@ -13,14 +13,14 @@ from pathlib import Path
 from conftest import ROOT, TASKS, bus_url, sim_daemon
 from hostile import byte_level, well_formed
 
-from simbus import (ACTION, EVENT, IMAGE_PREFIX, INSTRUCTION, OBS, SAMPLE_REPLY, SAMPLE_REQUEST,
+from simbus import (ACTION, EVENT, IMAGE_PREFIX, INSTRUCTION, INSTRUCTION2, OBS, SAMPLE_REPLY, SAMPLE_REQUEST,
                     SIM_CMD, SIM_INFO, Bus)
 
 N_BYTE_LEVEL, N_WELL_FORMED = 20_000, 3_000
 RATE_PER_S = 2000          # hostile messages per second (a flood, but below what drops real packets)
 GRID = ["--sources", "3,9", "--targets", "3,9", "--switch-steps", "0:60:20", "--repeats", "3",
         "--discover-s", "1.5", "--sims", "fuzz-target"]
-CHANNELS = [OBS, ACTION, INSTRUCTION, SIM_CMD, SIM_INFO, EVENT, SAMPLE_REQUEST, SAMPLE_REPLY,
+CHANNELS = [OBS, ACTION, INSTRUCTION, INSTRUCTION2, SIM_CMD, SIM_INFO, EVENT, SAMPLE_REQUEST, SAMPLE_REPLY,
             IMAGE_PREFIX + "AGENTVIEW", "RESTEER_SIGNED", "SOMEONE_ELSES_CHANNEL"]
 
 
@@ -63,7 +63,6 @@ def evaluate(url, out):
     w.stop.set()
     assert p.returncode == 0, err[-2000:]
     s = json.loads((out / "summary.json").read_text())
-    s["config"].pop("out"), s["config"].pop("lcm_url")
     return s, w.peak[p.pid], err
 
 

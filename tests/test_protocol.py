@@ -155,8 +155,8 @@ def test_cpp_channel_names_come_from_sim_channels_h_and_match_simbus():
     import simbus
     header = (ROOT / "sim" / "channels.h").read_text()
     cpp = dict(re.findall(r'constexpr\s+const\s+char\s*\*\s*(\w+)\s*=\s*"([^"]*)"\s*;', header))
-    names = ("OBS", "ACTION", "INSTRUCTION", "SIM_CMD", "SIM_INFO", "EVENT", "SAMPLE_REQUEST", "SAMPLE_REPLY",
-             "IMAGE_PREFIX")
+    names = ("OBS", "ACTION", "INSTRUCTION", "INSTRUCTION2", "SIM_CMD", "SIM_INFO", "EVENT", "SAMPLE_REQUEST",
+             "SAMPLE_REPLY", "IMAGE_PREFIX")
     assert cpp == {n: getattr(simbus, n) for n in names}
     sources = [*ROOT.glob("sim/*.cc"), *ROOT.glob("sim/*.h"), ROOT / "bench" / "zero_client.cc"]
     literal = {str(p.relative_to(ROOT)): re.findall(r'"RESTEER_\w*"', p.read_text())

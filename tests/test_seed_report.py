@@ -95,8 +95,12 @@ def test_numbers_over_seeds_and_cells_and_the_json(grid, capsys):
     assert mb["delta"]["over_seeds"]["mean"] == pytest.approx(np.mean(d))
     assert mb["delta"]["over_seeds"]["se"] == pytest.approx(se(d))
     cells = [0.75 - 1 / 3] + [(0.5 + 0.75 + 0.5) / 3 - 1 / 3] * 11    # over cells: means over seeds, then B - A
+    ci = mb["delta"]["over_cells"].pop("ci95")
     assert mb["delta"]["over_cells"] == {"mean": pytest.approx(np.mean(cells)), "se": pytest.approx(se(cells)),
                                          "cells": 12}
+    assert ci == [pytest.approx(np.mean(cells) - 2.201 * se(cells)), pytest.approx(np.mean(cells) + 2.201 * se(cells))]
+    assert mb["delta"]["over_seeds"]["ci95"] == [pytest.approx(np.mean(d) - 4.303 * se(d)),
+                                                 pytest.approx(np.mean(d) + 4.303 * se(d))]   # 3 seeds: t(0.975, 2)
     # single-task from the grid's j = i, k = 0 cells: A's task c is 0.5 in seed 0
     assert ma["single_task"]["per_seed"] == pytest.approx([2.5 / 3, 1, 1])
     assert ma["single_task"]["weakest"] == {"task": "c", "mean": pytest.approx(2.5 / 3)}
@@ -177,7 +181,9 @@ def test_results_index_table_over_training_seeds(grid, monkeypatch):
     head, seeds = text.split("Over training seeds", 1)
     plain = {**index, "results": [{k: v for k, v in e.items() if k not in ("group", "train_seed")}
                                   for e in index["results"]]}
-    assert results_index.table(plain) == head.rstrip("\n") + "\n"    # without groups: the table as before
+    every = results_index.table(index, all_rows=True).split("Over training seeds", 1)[0]
+    assert results_index.table(plain) == every.rstrip("\n") + "\n"    # without groups: the table as before
+    assert "A-s0" in every and "A-s0" not in head and "4 more entries are training seeds" in head   # one row per group
     rows = [r for r in seeds.splitlines() if r.startswith("| A") or r.startswith("| B")]
     assert rows[0] == "| A | quick | 2 (0, 1) | 0.375 ± 0.125 | reference | reference | 0.917 ± 0.083 |"
     b_seeds = [(11 * 0.5 + 1.0) / 12, 0.75]

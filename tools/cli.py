@@ -64,9 +64,10 @@ def parse(cls, doc: str, argv=None):
     help_of = _comments(cls)
     for f in dataclasses.fields(cls):
         flag = "--" + f.name.replace("_", "-")
-        h = help_of.get(f.name, "") + f" (default: {f.default!r})"
-        if "nargs" in f.metadata:  # a positional argument: field(default=..., metadata={"nargs": "?"})
-            p.add_argument(f.name, nargs=f.metadata["nargs"], default=f.default, help=h)
+        dflt = f.default_factory() if f.default is dataclasses.MISSING else f.default   # default_factory=list
+        h = help_of.get(f.name, "") + f" (default: {dflt!r})"
+        if "nargs" in f.metadata:  # a positional argument: field(default=..., metadata={"nargs": "?" or "+"})
+            p.add_argument(f.name, nargs=f.metadata["nargs"], default=dflt, help=h)
             continue
         if isinstance(f.default, bool):
             p.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default, help=h)

@@ -4,11 +4,13 @@
     lcm-logplayer -s 5 runs/session.lcmlog & .venv/bin/python tools/cmi.py --listen --checkpoint ckpt/base
     .venv/bin/python tools/serve_policy.py --checkpoint ckpt/base &   # then sample through the bus:
     .venv/bin/python tools/cmi.py --listen --via-bus --instructions-from ckpt/base --idle-s 30
+    .venv/bin/python tools/cmi.py --log runs/session.lcmlog --policy my_module:MyPolicy --out results/cmi_mine
 
 States: the first observation (RESTEER_OBS) of each switch step (--steps) of each episode
 (sim_id, env_id, episode_id); re-publishes of a step are ignored; the source task is that
 observation's task_index. At each state, --samples chunks for each task instruction
-(RESTEER_SIM_INFO's list, else the checkpoint's), sampled in-process (--checkpoint) or by
+(RESTEER_SIM_INFO's list, else the checkpoint's), sampled in-process (--checkpoint, or --policy
+module:Class: your Python policy's sample(obs, n, seed), tools/policy_api.py, docs/own_policy.md) or by
 action_sample_request_t (--via-bus); seeded from (--seed, layout seed, step), so a log read
 directly, replayed onto the bus, or live give the same numbers. Chunks -> --feature ->
 --estimator (tools/cmi_estimators.py, docs/cmi.md). Writes <out>/cmi_states.jsonl (+ .csv),
@@ -47,6 +49,8 @@ class Args:
     lcm_url: str = ""             # LCM provider for --listen / --via-bus ("" = LCM default)
     checkpoint: str = ""          # sample in-process from this policy checkpoint directory
     via_bus: bool = False         # sample through RESTEER_SAMPLE_REQUEST (tools/serve_policy.py)
+    policy: str = ""              # sample in-process from your Python policy: module:Class or path/to/file.py:Class (its sample(); docs/own_policy.md)
+    policy_kwargs: str = ""       # --policy: the class's keyword arguments as a JSON object ("" = none)
     instructions_from: str = ""   # checkpoint dir whose instruction list to use if no SIM_INFO
     steps: str = "0:100:5"        # switch steps as start:stop:stride
     samples: int = 32             # chunks per instruction and state (N)
@@ -66,8 +70,7 @@ class Args:
     def check(self) -> None:
         if bool(self.log) == self.listen:
             raise UserError("give exactly one state source: --log FILE or --listen")
-        if bool(self.checkpoint) == self.via_bus:
-            raise UserError("give exactly one sampler: --checkpoint DIR or --via-bus")
+        check_sampler(self)
         if self.log:
             cli.in_file("--log", self.log)
         if self.checkpoint:
@@ -90,12 +93,23 @@ class Args:
         cli.out_dir("--out", self.out)
 
 
+def check_sampler(args: Args) -> None:
+    if bool(args.checkpoint) + bool(args.via_bus) + bool(args.policy) != 1:
+        raise UserError("give exactly one sampler: --checkpoint DIR, --policy module:Class or --via-bus")
+    if args.policy:
+        import policy_api
+        policy_api.parse_spec(args.policy)
+        policy_api.parse_kwargs(args.policy_kwargs)
+
+
 def check_noise_scale(args: Args) -> None:
     cli.nonneg("--noise-scale", args.noise_scale)
     if not math.isfinite(args.noise_scale):
         raise UserError(f"--noise-scale must be finite, got {args.noise_scale}")
     # action_sample_request_t carries no noise scale and tools/serve_policy.py answers sample
     # requests at noise 1: a scaled request cannot be honoured over the bus
+    if args.policy and args.noise_scale != 1.0:
+        raise UserError(f"--noise-scale {args.noise_scale}: a --policy samples with its own noise (sample(obs, n, seed))")
     if args.via_bus and args.noise_scale != 1.0:
         raise UserError(f"--noise-scale {args.noise_scale} needs in-process sampling (--checkpoint): "
                         "action_sample_request_t has no noise-scale field and tools/serve_policy.py "
@@ -123,6 +137,9 @@ class Sampler:
         if args.via_bus:
             bus.subscribe(SAMPLE_REPLY, action_sample_reply_t,
                           lambda ch, r: self.replies.__setitem__(r.request_id, r), queue_capacity=100)
+        elif args.policy:
+            from serve_policy import PythonBackend
+            self.backend = PythonBackend(args)   # the openpi LIBERO keys; no camera frames from a log: no image keys
         else:
             from serve_policy import LocalBackend
             self.backend = LocalBackend(args.checkpoint, args.threads)
@@ -329,8 +346,7 @@ def write_json(path: str, obj) -> None:
 def main(args: Args) -> int:
     if bool(args.log) == args.listen:
         raise UserError("give exactly one state source: --log FILE or --listen")
-    if bool(args.checkpoint) == args.via_bus:
-        raise UserError("give exactly one sampler: --checkpoint DIR or --via-bus")
+    check_sampler(args)
     if args.feature not in ce.FEATURES or args.estimator not in ce.ESTIMATORS:
         raise UserError(f"--feature one of {ce.FEATURES}, --estimator one of {ce.ESTIMATORS}")
     if args.samples < 2:

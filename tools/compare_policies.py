@@ -12,6 +12,8 @@ stdout: the comparison table (tools/steer_scores.py compare: scores, standard er
 paired differences to the first checkpoint ± SE over their common cells; "LABEL [oracle]" and a
 footnote for a checkpoint trained on oracle data, steer_scores.oracle_of). Figures:
 <out>/<label>/heatmap_*.png, curve, grid; <out>/score_by_switch_step.png: every checkpoint's curve.
+--shard I/N evaluates only shard I of each grid (its own private sim and policy; --private-port keeps
+shards on one host apart) and prints no table: join the shards with tools/merge_eval.py (docs/scale.md).
 """
 from __future__ import annotations
 
@@ -28,6 +30,7 @@ import evaluate
 import lcmlog
 import procs
 import seeds
+import shards
 import steer_scores
 from cli import UserError
 
@@ -46,6 +49,8 @@ class Args:
     seed: int = 0                  # evaluation seed (layouts)
     sources: str = "all"           # source tasks to evaluate (comma list of indices, or all)
     targets: str = "all"           # target tasks to evaluate (comma list of indices, or all)
+    shard: str = ""                # I/N: evaluate only shard I of N of each grid (tools/shards.py); join with tools/merge_eval.py
+    private_port: int = 0          # UDP port of the private bus (0 = one from this process id); distinct per shard on one host
 
     def check(self) -> None:
         ckpts, labels = self.checkpoints.split(","), self.labels.split(",")
@@ -64,6 +69,9 @@ class Args:
         cli.in_range("--seed", self.seed, 0, seeds.MAX_ROLLOUT_SEED)   # evaluate's layout namespace
         cli.task_list("--sources", self.sources)
         cli.task_list("--targets", self.targets)
+        shards.parse("--shard", self.shard)
+        if self.private_port:
+            cli.in_range("--private-port", self.private_port, 1024, 65535)
 
 
 def wait_policy(proc: subprocess.Popen, log: Path, timeout_s: float = 60.0) -> None:
@@ -89,9 +97,11 @@ def main(args: Args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     url, sim = args.lcm_url, None
+    sim_id = "demo" if not args.shard else "demo-shard" + args.shard.split("/")[0]
     if not url:   # a private multicast port, never routed off the host (ttl=0)
-        url = procs.private_url(7000, 900)
-        sim = procs.start_sim(url, sim_id="demo", envs=args.envs, threads=args.threads, stderr=subprocess.DEVNULL)
+        url = (f"udpm://239.255.76.67:{args.private_port}?ttl=0" if args.private_port
+               else procs.private_url(7000, 900))
+        sim = procs.start_sim(url, sim_id=sim_id, envs=args.envs, threads=args.threads, stderr=subprocess.DEVNULL)
     summaries = []
     try:
         for ckpt, label in zip(ckpts, labels):
@@ -107,13 +117,17 @@ def main(args: Args) -> int:
                 with contextlib.redirect_stdout(sys.stderr):   # stdout: only the comparison
                     evaluate.main(evaluate.Args(out=str(d), quick=args.quick and not args.single_task,
                                                 single_task=args.single_task, lcm_url=url, seed=args.seed,
-                                                sims="demo" if sim else "", sources=args.sources,
-                                                targets=args.targets, give_up_s=300))   # our own sim and policy: a dead one is an error
+                                                sims=sim_id if sim else "", sources=args.sources,
+                                                targets=args.targets, shard=args.shard, give_up_s=300))   # our own sim and policy: a dead one is an error
             finally:
                 procs.stop(pol)
             summaries.append(json.loads((d / "summary.json").read_text()))
     finally:
         procs.stop(sim)
+    if args.shard:   # a shard's summaries are partial: no comparison until tools/merge_eval.py has joined them
+        print(f"compare: shard {args.shard} done: {', '.join(str(out / x) for x in labels)}; join the shards with "
+              f"tools/merge_eval.py", file=sys.stderr)
+        return 0
     oracles = [steer_scores.oracle_of(cli.checkpoint("--checkpoints", c)) for c in ckpts]
     rates = [steer_scores.cell_rates(s, str(out / x / "summary.json")) for s, x in zip(summaries, labels)]
     shown, notes = steer_scores.oracle_labels(labels, oracles)

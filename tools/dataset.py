@@ -11,7 +11,14 @@ timestamps 1980-01-01 00:00:00 and attributes, fixed compression level, single-t
 zstd, sorted JSON keys) and atomically (temp file + rename, `lcmlog.write_atomic`), so the
 same content always gives byte-identical files. Loading never unpickles: object arrays
 cannot be saved and arrays are read with `np.load(..., allow_pickle=False)`.
-meta always has `format: "resteer-dataset"` and `format_version: 1`. See docs/data.md.
+meta always has `format: "resteer-dataset"` and `format_version`: 1 for datasets without camera
+frames (their bytes are what they always were), 2 for datasets with them (log_to_dataset.py --images):
+per camera C, `image_C_bytes` (uint8, every frame's JPEG or PNG file, concatenated) and `image_C_offset`
+(int64, N + 1: frame f's file is bytes[offset[f]:offset[f + 1]]). Version-1 files load unchanged.
+
+    rgb = dataset.image(arrays, "agentview", f)      # uint8 H x W x 3 of frame f (its observation's image)
+
+See docs/data.md.
 """
 from __future__ import annotations
 
@@ -30,7 +37,9 @@ import zstandard
 import lcmlog
 
 FORMAT = "resteer-dataset"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2          # 2: camera frames (image_<camera>_bytes / _offset); written only with them
+PLAIN_VERSION = 1           # the version of a dataset without camera frames (unchanged bytes)
+IMAGE_BYTES, IMAGE_OFFSET = "_bytes", "_offset"   # image_<camera> + these: the two arrays of one camera
 SUFFIX = ".rsd.zst"
 LEVEL = 9                        # zstd level, fixed so that output bytes are reproducible
 META = "meta.json"
@@ -72,7 +81,7 @@ def encode(arrays: dict[str, np.ndarray], meta: dict) -> bytes:
         np.save(buf, a, allow_pickle=False)
         members[name + ".npy"] = buf.getvalue()
     m = dict(_jsonable(meta))
-    m["format"], m["format_version"] = FORMAT, FORMAT_VERSION
+    m["format"], m["format_version"] = FORMAT, (FORMAT_VERSION if cameras(arrays) else PLAIN_VERSION)
     members[META] = json.dumps(m, sort_keys=True, indent=1, allow_nan=False).encode() + b"\n"
     out = io.BytesIO()
     with zipfile.ZipFile(out, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:
@@ -115,6 +124,50 @@ def load(path: str) -> tuple[dict[str, np.ndarray], dict]:
         return decode(f.read())
 
 
+# ---------------------------------------------------------------------------- camera frames
+def pack_images(camera: str, files: list[bytes]) -> dict[str, np.ndarray]:
+    """The two arrays of one camera from its per-frame image files (JPEG or PNG bytes, one per frame)."""
+    if not camera or not camera.replace("_", "").isalnum():
+        raise ValueError(f"bad camera name {camera!r}")
+    lengths = np.array([len(f) for f in files], np.int64)
+    offset = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+    data = np.frombuffer(b"".join(files), np.uint8) if files else np.zeros(0, np.uint8)
+    return {f"image_{camera}{IMAGE_BYTES}": data, f"image_{camera}{IMAGE_OFFSET}": offset}
+
+
+def cameras(arrays: dict) -> list[str]:
+    """The cameras whose frames the dataset holds (sorted; [] for a dataset without images)."""
+    return sorted(n[len("image_"):-len(IMAGE_OFFSET)] for n in arrays
+                  if n.startswith("image_") and n.endswith(IMAGE_OFFSET)
+                  and "image_" + n[len("image_"):-len(IMAGE_OFFSET)] + IMAGE_BYTES in arrays)
+
+
+def image_file(arrays: dict, camera: str, frame: int) -> bytes:
+    """Frame `frame`'s stored image file (JPEG or PNG bytes) of `camera`."""
+    if camera not in cameras(arrays):
+        raise KeyError(f"no camera {camera!r} in this dataset (cameras: {', '.join(cameras(arrays)) or 'none'})")
+    off = arrays[f"image_{camera}{IMAGE_OFFSET}"]
+    if not 0 <= frame < len(off) - 1:
+        raise IndexError(f"frame {frame} out of range (0 .. {len(off) - 2})")
+    return arrays[f"image_{camera}{IMAGE_BYTES}"][int(off[frame]):int(off[frame + 1])].tobytes()
+
+
+def image(arrays: dict, camera: str, frame: int) -> np.ndarray:
+    """uint8 H x W x 3 (top row first, as image_t) of frame `frame`'s observation, camera `camera`."""
+    from PIL import Image
+    with Image.open(io.BytesIO(image_file(arrays, camera, frame))) as im:
+        return np.asarray(im.convert("RGB"), dtype=np.uint8)
+
+
+def _keep_images(arrays: dict, out: dict, keep: np.ndarray) -> None:
+    """keep_frames for the camera arrays: the kept frames' files, re-packed."""
+    for cam in cameras(arrays):
+        off = arrays[f"image_{cam}{IMAGE_OFFSET}"]
+        if len(off) != len(keep) + 1:
+            raise ValueError(f"camera {cam!r} has {len(off) - 1} frames, not {len(keep)}")
+        out.update(pack_images(cam, [image_file(arrays, cam, f) for f in np.nonzero(keep)[0]]))
+
+
 # ---------------------------------------------------------------------------- filters
 def keep_frames(arrays: dict[str, np.ndarray], keep: np.ndarray) -> dict[str, np.ndarray]:
     """A copy with the frames where `keep` (one bool per frame) holds; every episode must keep at
@@ -125,7 +178,10 @@ def keep_frames(arrays: dict[str, np.ndarray], keep: np.ndarray) -> dict[str, np
     if keep.shape != (n_frames,):
         raise ValueError(f"keep mask of shape {keep.shape} for {n_frames} frames")
     out = {}
+    _keep_images(arrays, out, keep)
     for name, a in arrays.items():
+        if name in out:
+            continue
         if name.startswith(("episode_", "final_")):
             out[name] = a.copy()
         elif len(a) != n_frames:
@@ -179,6 +235,10 @@ def summary(arrays: dict[str, np.ndarray], meta: dict) -> list[str]:
     for name in sorted(arrays):
         a = arrays[name]
         lines.append(f"array\t{name}\t{tuple(a.shape)}\t{a.dtype}")
+    for cam in cameras(arrays):
+        h, w = image(arrays, cam, 0).shape[:2] if len(arrays[f"image_{cam}{IMAGE_OFFSET}"]) > 1 else (0, 0)
+        size = int(arrays[f"image_{cam}{IMAGE_BYTES}"].size)
+        lines.append(f"camera\t{cam}\t{h}x{w}\t{size} bytes")
     n_ep = len(arrays["episode_id"]) if "episode_id" in arrays else 0
     n_fr = len(arrays["step"]) if "step" in arrays else 0
     lines.append(f"episodes\t{n_ep}")

@@ -31,6 +31,14 @@ events, observations, action chunks, the switch) as DIR/<key>.lcmlog.zst (record
 atomically and before its record, so a resumed run keeps them; a finished rollout whose
 log is missing is run again (rollouts are deterministic per key). In-process use:
 connect(args, out) once, then run_rollouts(ev, keys) per batch (tools/srbc.py).
+--shard I/N runs every N-th rollout of the grid from the I-th into a normal, resumable --out (plus
+<out>/shard.json); tools/merge_eval.py joins the N outputs into the summary an unsharded run gives
+(docs/scale.md). summary.json's config holds the settings that determine the result; where the run was
+deployed (--out, --lcm-url, --sims, timeouts, --record) is in config.json and run_stats.json.
+--switch-mode finish: at step k the instruction becomes j's (the observations from k on carry it) but
+the env first executes the actions still queued, and the policy infers under j's instruction when the
+queue runs out (instruction2_t FINISH_CHUNK on RESTEER_INSTRUCTION2); drop, the default, sends what it
+always sent (instruction_t: the queue is dropped, the paper's protocol). finish is part of the config.
 """
 from __future__ import annotations
 
@@ -44,17 +52,26 @@ from pathlib import Path
 import cli
 import lcmlog
 import seeds
+import shards
 import steer_scores
 from cli import UserError
-from simbus import ACTION, EVENT, INSTRUCTION, OBS, POLICY_INFO, SIM_CMD, SIM_INFO, Bus, now_us, peek_observation
+from eval_provenance import (POLICY_GRACE_S, PROVENANCE, PROVENANCE_VERSION, check_same_policy, describe, policy_dict,
+                             policy_identity, read_provenance, sim_entry, summary_provenance)
+from simbus import (ACTION, EVENT, INSTRUCTION, INSTRUCTION2, OBS, POLICY_INFO, SIM_CMD, SIM_INFO, Bus, now_us,
+                    peek_observation)
 
-from resteer import action_chunk_t, event_t, instruction_t, policy_info_t, sim_command_t, sim_info_t
+from resteer import action_chunk_t, event_t, instruction2_t, instruction_t, policy_info_t, sim_command_t, sim_info_t
 
 FORMAT_VERSION = 2   # 2: layout seeds by purpose (tools/seeds.py); --steps renamed --switch-steps
 WAIT_S = 10.0       # nothing answered this long: say what is missing (once per quiet spell)
 MAX_ENVS = 4096     # a heartbeat announcing more envs is not believed
 MAX_HEARD = 1000    # sim ids remembered from heartbeats (a flood of forged ids stays bounded)
 RUNTIME = ("give_up_s",)  # flags that change no result and are not part of config.json / summary.json
+# where and how the run was deployed: in config.json and run_stats.json, not in summary.json (so a run on
+# another bus, into another --out, or merged from shards (tools/merge_eval.py) has the same summary)
+DEPLOYMENT = ("out", "lcm_url", "sims", "sim_timeout_s", "stall_timeout_s", "discover_s", "max_attempts", "record",
+              "record_success_only")
+SHARD = "shard.json"   # <out>/shard.json of a --shard run: its keys, for tools/merge_eval.py
 
 
 @dataclass
@@ -80,6 +97,8 @@ class Args:
     cells: str = ""              # JSON file [[source, target, k, repeat], ...]: run these rollouts instead of the grid
     record: str = ""             # directory: each finished rollout's messages as <key>.lcmlog.zst
     record_success_only: bool = False  # with --record: record only successful rollouts
+    shard: str = ""              # I/N: run only every N-th rollout of the grid from the I-th (tools/shards.py); merge the N outputs with tools/merge_eval.py
+    switch_mode: str = "drop"  # drop: the env drops its queued chunk at the switch (the paper's protocol); finish: it finishes the chunk first
 
     def check(self) -> None:
         """Parse-time checks (task indices again against the sims' count in grid())."""
@@ -105,6 +124,8 @@ class Args:
             cli.in_file("--cells", self.cells)
         if self.record:
             cli.out_dir("--record", self.record)
+        shards.parse("--shard", self.shard)
+        cli.choice("--switch-mode", self.switch_mode, ("drop", "finish"))
 
 
 QUICK_STEPS = [0, 20, 40, 60, 80]   # --quick: switch steps, 1 repeat
@@ -149,57 +170,9 @@ def record_name(key: tuple) -> str:
     return f"src{i:02d}_tgt{j:02d}_k{k:03d}_r{r:02d}.lcmlog.zst"
 
 
-PROVENANCE = "provenance.json"   # <out>/provenance.json: what the rollouts of out/ were run with
-PROVENANCE_VERSION = 1
-POLICY_GRACE_S = 5.0   # rollouts answered this long without a policy announcement: warn (once)
-POLICY_FIELDS = ("policy_id", "backend", "checkpoint", "weights_sha256", "noise_scale", "n_execute", "seed",
-                 "answer", "code_commit")   # policy_info_t, as recorded
-IDENTITY = ("weights_sha256", "backend", "checkpoint", "noise_scale", "n_execute", "seed")   # "the same policy"
-
-
-def policy_dict(m) -> dict:
-    """The recorded fields of a policy_info_t (utime is volatile: not recorded)."""
-    return {f: getattr(m, f) for f in POLICY_FIELDS}
-
-
-def policy_identity(p: dict) -> tuple:
-    return tuple(p.get(f) for f in IDENTITY)
-
-
-def describe(p: dict) -> str:
-    """One policy for an error line: checkpoint, weights digest and the settings that differ between runs."""
-    return (f"{p.get('backend')} {p.get('checkpoint')!r} (weights sha256 {p.get('weights_sha256') or '-'}, "
-            f"noise scale {p.get('noise_scale')}, n_execute {p.get('n_execute')}, seed {p.get('seed')})")
-
-
-def check_same_policy(old, new: dict, where: str) -> None:
-    """UserError if a recorded policy (None: unknown, accepted) is not the same policy as new."""
-    if old is not None and policy_identity(old) != policy_identity(new):
-        raise UserError(f"{where} policy {describe(old)}, but the policy on the bus is {describe(new)}; "
-                        "use another --out")
-
-
-def read_provenance(path: Path) -> dict:
-    """A provenance.json ({} if there is none; UserError if it is unreadable)."""
-    if not path.exists():
-        return {}
-    try:
-        p = json.loads(path.read_text())
-    except (OSError, ValueError) as e:
-        raise UserError(f"{path}: unreadable: {e}; move it away (or use another --out)") from None
-    if not isinstance(p, dict):
-        raise UserError(f"{path}: not a provenance record; move it away (or use another --out)")
-    return p
-
-
-def sim_entry(s) -> dict:
-    """A sim's provenance: its id, build (sim_info_t.version, e.g. "resteer-sim 0.1.0") and scene."""
-    return {"sim_id": s.sim_id, "version": s.version, "scene": s.scene}
-
-
 def protocol(args) -> str:
     """quick, single_task, full (the default grid) or custom (--cells, or other grid settings)."""
-    if args.cells:
+    if args.cells or getattr(args, "switch_mode", "drop") != "drop":   # finish: not the paper's switch
         return "custom"
     if args.single_task:
         return "single_task"
@@ -209,20 +182,6 @@ def protocol(args) -> str:
     grid_fields = ("switch_steps", "steps", "repeats", "sources", "targets", "step_limit", "warmup_steps")
     same = all(getattr(args, f) == getattr(dflt, f) for f in grid_fields if hasattr(dflt, f))
     return "full" if same else "custom"
-
-
-def summary_provenance(ev, records: list[dict]) -> dict:
-    """summary.json's provenance: identical for two runs of the same policy and code. Sims are named by
-    build and scene only (which sim ids, hosts or envs ran a rollout changes no result; <out>/provenance.json
-    and run_stats.json keep the ids)."""
-    prov = ev.provenance()
-    used = {r.get("sim_id") for r in records}
-    builds = {(e["version"], e["scene"]) for sid, e in prov["sims"].items() if sid in used}
-    if used - set(prov["sims"]):
-        builds.add(("unknown", "unknown"))   # a record of a sim whose heartbeat was never recorded
-    return {"policy": prov["policy"], "sims": [{"version": v, "scene": sc} for v, sc in sorted(builds)],
-            "evaluator_commit": prov["evaluator_commit"], "seed": prov["seed"], "protocol": prov["protocol"],
-            "format_version": PROVENANCE_VERSION}
 
 
 def read_records(path: Path) -> dict:
@@ -445,10 +404,10 @@ class Evaluator:
         episode id) or its switch (the sim names the episode, or the step k already passed)."""
         if e.request_id == ro["episode"]:
             return True
-        k = ro["key"][2]
+        k, ch = ro["key"][2], INSTRUCTION if self.args.switch_mode == "drop" else INSTRUCTION2
         return k > 0 and e.request_id == -1 and (
-            e.message == f"{INSTRUCTION}: episode {ro['episode']} is not running"
-            or e.message.startswith(f"{INSTRUCTION}: apply_at_step {k} already passed"))
+            e.message == f"{ch}: episode {ro['episode']} is not running"
+            or e.message.startswith(f"{ch}: apply_at_step {k} already passed"))
 
     def impossible_end(self, e, after: int = 0) -> str:
         """What is impossible about EPISODE_END e ("" = nothing): values no sim sends (first
@@ -555,11 +514,14 @@ class Evaluator:
         if self.args.record:
             ro["log"] = []
         if k > 0:  # queued behind the reset on the same socket: applied exactly at step k
-            m = instruction_t()
+            drop = self.args.switch_mode == "drop"   # finish: the queued actions run on after k
+            m, ch = (instruction_t(), INSTRUCTION) if drop else (instruction2_t(), INSTRUCTION2)
             m.utime, m.sim_id, m.env_id, m.episode_id = now_us(), sim_id, env, episode
             m.text, m.apply_at_step, m.source = self.tasks[j], k, instruction_t.EVALUATOR
-            self.bus.publish(INSTRUCTION, m)
-            self.keep(ro, k, INSTRUCTION, m.encode())
+            if not drop:
+                m.queue_at_switch = instruction2_t.FINISH_CHUNK
+            self.bus.publish(ch, m)
+            self.keep(ro, k, ch, m.encode())
 
     def tick(self) -> None:
         now = time.time()
@@ -699,11 +661,33 @@ def resume_config(out: Path, config: dict) -> None:
             raise UserError(f"{out} holds an evaluation of format {old.get('format_version')} (other layout seeds), "
                             f"not {FORMAT_VERSION}; use another --out")
         same = ("quick", "single_task", "switch_steps", "repeats", "sources", "targets", "step_limit",
-                "warmup_steps", "seed", "layout_purpose", "cells_sha256")
+                "warmup_steps", "seed", "layout_purpose", "cells_sha256", "shard", "switch_mode")
         if any(old.get(k) != config.get(k) for k in same):
             raise UserError(f"{out} holds an evaluation with other settings; use another --out")
     else:
         lcmlog.write_atomic(str(cfg_path), json.dumps(config, indent=1).encode())
+
+
+def result_config(args: Args, ks: list[int], cells_sha: str | None) -> dict:
+    """summary.json's config: every setting that determines the result (not DEPLOYMENT or RUNTIME ones)."""
+    config = {**{k: v for k, v in asdict(args).items() if k not in RUNTIME + DEPLOYMENT + ("shard", "switch_mode")},
+              "switch_steps": ks, "format_version": FORMAT_VERSION}
+    if cells_sha:
+        config["cells_sha256"] = cells_sha
+    if args.shard:
+        config["shard"] = args.shard
+    if args.switch_mode != "drop":   # drop (the paper's switch) is absent: older summaries stay byte-identical
+        config["switch_mode"] = args.switch_mode
+    return config
+
+
+def write_shard(out: Path, spec: str, grid_keys: list, ev) -> None:
+    """<out>/shard.json: which of the run's rollouts this shard runs (tools/merge_eval.py checks it)."""
+    i, n = shards.parse("--shard", spec)
+    doc = {"format": "resteer-eval-shard", "format_version": 1, "shard": spec, "index": i, "count": n,
+           "grid_keys": len(grid_keys), "grid_sha256": shards.keys_sha256(grid_keys),
+           "keys": [list(k) for k in shards.take(grid_keys, spec)], "tasks": ev.names, "task_instructions": ev.tasks}
+    lcmlog.write_atomic(str(out / SHARD), json.dumps(doc).encode())
 
 
 def main(args: Args) -> int:
@@ -714,23 +698,24 @@ def main(args: Args) -> int:
         keys, ks, cells_sha = read_cells(args.cells, len(ev.tasks))
     else:
         keys, ks = grid(args, len(ev.tasks))
-    config = {**{k: v for k, v in asdict(args).items() if k not in RUNTIME}, "switch_steps": ks,
-              "format_version": FORMAT_VERSION}
-    if cells_sha:
-        config["cells_sha256"] = cells_sha
-    resume_config(out, config)
+    config = result_config(args, ks, cells_sha)
+    resume_config(out, {**config, **{k: getattr(args, k) for k in DEPLOYMENT}})
+    if args.shard:
+        write_shard(out, args.shard, keys, ev)
+        keys = shards.take(keys, args.shard)
     ev.save_provenance()   # at the start: a resume into out/ checks its policy against this record
     t0 = time.time()
     records = run_rollouts(ev, keys)
     summary = steer_scores.summarize(records, ev.names, ks, config)
     summary["task_instructions"] = ev.tasks
-    summary["provenance"] = summary_provenance(ev, records)   # no timestamps, no sim ids: stable across runs
+    summary["provenance"] = summary_provenance(ev.provenance(), records)   # no timestamps, no sim ids: stable across runs
     lcmlog.write_atomic(str(out / "summary.json"), json.dumps(summary, indent=1).encode())
     stats = {"wall_s": time.time() - t0, "new_rollouts": ev.n_new, "redone_rollouts": ev.redone,
              "sims": {k: v["info"].n_envs for k, v in ev.sims.items()}, "foreign_rejections": ev.foreign,
              "ignored_heartbeats": ev.ignored_infos, "ignored_events": ev.ignored_events,
              "decode_errors": ev.bus.decode_errors, "handler_errors": ev.bus.handler_errors,
-             "sim_builds": ev.provenance()["sims"]}
+             "sim_builds": ev.provenance()["sims"], "sims_heard": sorted(ev.heard),
+             "deployment": {k: getattr(args, k) for k in DEPLOYMENT}}
     lcmlog.write_atomic(str(out / "run_stats.json"), json.dumps(stats, indent=1).encode())
     steer_scores.plots(summary, str(out))
     print(steer_scores.markdown(summary))

@@ -33,9 +33,18 @@ line for the followed env (--env, default 0, of the first sim: step, instruction
 redrawn from its observations; switches and episode starts/ends print above it as the history.
 `list`, `history`, `quit` (or ^D). Plain line input: works over ssh and under tmux.
 
+--switch-mode drop|finish (every way above): what the env does with the actions still queued at the
+switch. drop (the default) sends instruction_t on RESTEER_INSTRUCTION, as always: the queue is dropped
+and the observation of the switch step asks the policy for a chunk under the new instruction. finish
+sends instruction2_t (queue_at_switch = FINISH_CHUNK) on RESTEER_INSTRUCTION2: the observations from
+the switch step on carry the new instruction, but the env first executes the queued actions; the
+policy is asked for a new chunk only when the queue runs out (LeRobot-style live instruction edits).
+The applied step printed is the switch step either way (docs/messages.md, "The switch protocol").
+
 --auth-key FILE (tools/auth.py, docs/deploy.md "Threat model and authentication"): instructions are
 signed (RESTEER_SIGNED_INSTRUCTION), and only signed heartbeats, observations and events are
-believed; plain, replayed or badly signed ones are refused and counted (stderr).
+believed; plain, replayed or badly signed ones are refused and counted (stderr). The signed robot
+path carries instruction_t only, so --switch-mode finish is refused with --auth-key.
 """
 from __future__ import annotations
 
@@ -53,12 +62,13 @@ from pathlib import Path
 
 import cli
 from cli import UserError
-from simbus import EVENT, INSTRUCTION, OBS, SIM_INFO, Bus, now_us
+from simbus import EVENT, INSTRUCTION, INSTRUCTION2, OBS, SIM_INFO, Bus, now_us
 from auth import AuthBus, open_bus, signed_channel
 
-from resteer import event_t, instruction_t, observation_t, sim_info_t
+from resteer import event_t, instruction2_t, instruction_t, observation_t, sim_info_t
 
 RUNNING = (sim_info_t.ENV_WARMUP, sim_info_t.ENV_RUNNING)
+SWITCH_MODES = ("drop", "finish")   # --switch-mode: instruction_t (queue dropped) / instruction2_t FINISH_CHUNK
 
 
 @dataclass
@@ -75,6 +85,7 @@ class Args:
     confirm_s: float = 0.5     # now / --at-step: wait this long for the sims' applied / rejected events
     timeout_s: float = 0.0     # --schedule, --at-step: give up after this many seconds (0 = never; --at-step: until the episode ends)
     auth_key: str = ""         # shared key file (chmod 600): sign instructions, believe only signed heartbeats, observations, events ("" = no authentication; docs/deploy.md)
+    switch_mode: str = "drop"  # drop: the env drops its queued actions at the switch (instruction_t); finish: it executes them first (instruction2_t)
 
     def check(self) -> None:
         if bool(self.instruction) + bool(self.schedule) + self.interactive != 1:
@@ -87,6 +98,10 @@ class Args:
         cli.nonneg("--timeout-s", self.timeout_s)
         if self.schedule:
             cli.in_file("--schedule", self.schedule)
+        cli.choice("--switch-mode", self.switch_mode, SWITCH_MODES)
+        if self.switch_mode == "finish" and self.auth_key:
+            raise UserError("--switch-mode finish sends instruction2_t, which the signed robot path does not carry "
+                            "(robot_bridge.py takes instruction_t only): use --switch-mode drop with --auth-key")
 
 
 def discover(bus: Bus, args: Args) -> dict:
@@ -144,16 +159,21 @@ def targets_for(text: str, sims: dict) -> dict:
 
 
 def publish(bus: Bus, sim_id: str, env: int, text: str, at_step: int = -1, episode: int = -1,
-            source: int = instruction_t.OPERATOR) -> None:
-    m = instruction_t()
+            source: int = instruction_t.OPERATOR, mode: str = "drop") -> None:
+    """mode drop: instruction_t on INSTRUCTION (the sim drops the queue); finish: instruction2_t with
+    FINISH_CHUNK on INSTRUCTION2 (the sim executes the queued actions first)."""
+    m = instruction_t() if mode == "drop" else instruction2_t()
     m.utime = now_us()
     m.sim_id, m.env_id, m.episode_id = sim_id, env, episode
     m.text, m.apply_at_step, m.source = text, at_step, source
-    bus.publish(INSTRUCTION, m)
+    if mode == "drop":
+        return bus.publish(INSTRUCTION, m)
+    m.queue_at_switch = instruction2_t.FINISH_CHUNK
+    bus.publish(INSTRUCTION2, m)
 
 
 def is_rejected_instruction(e) -> bool:
-    return e.type == event_t.REJECTED_INPUT and e.message.startswith(INSTRUCTION + ":")
+    return e.type == event_t.REJECTED_INPUT and e.message.startswith((INSTRUCTION + ":", INSTRUCTION2 + ":"))
 
 
 def running_envs(sims: dict, targets, env: int) -> list:
@@ -188,7 +208,7 @@ def inject_now(bus: Bus, sims: dict, args: Args) -> int:
     events: list = []
     bus.subscribe(EVENT, event_t, lambda ch, e: e.sim_id in targets and events.append(e))
     for sid, text in targets.items():
-        publish(bus, sid, args.env, text, args.at_step)
+        publish(bus, sid, args.env, text, args.at_step, mode=args.switch_mode)
     printed: set = set()
 
     def report() -> None:
@@ -285,7 +305,8 @@ def run_schedule(bus: Bus, sims: dict, args: Args) -> int:
             return fail(c, f"entry {c.k}: at_step {at} already passed (env at step {o.step})")
         if not c.sent and not o.episode_over and (when is None or o.first_success_step[when] >= 0):
             c.trigger_step = at if at is not None else o.first_success_step[when] if when is not None else o.step
-            publish(bus, c.sim_id, c.env, text, -1 if at is None else at, c.episode, instruction_t.SCHEDULE)
+            publish(bus, c.sim_id, c.env, text, -1 if at is None else at, c.episode, instruction_t.SCHEDULE,
+                    args.switch_mode)
             c.sent = True
         if o.episode_over:  # the last entry's APPLIED event comes before this observation
             fail(c, f"episode {c.episode} ended at step {o.step} before entry {c.k} was applied")
@@ -402,7 +423,7 @@ def interactive(bus: Bus, sims: dict, args: Args) -> int:
         except UserError as e:
             return con.say(f"error: {e}")
         for s, ins in targets.items():
-            publish(bus, s, args.env, ins)
+            publish(bus, s, args.env, ins, mode=args.switch_mode)
         con.say(f"sent {next(iter(targets.values()))!r} to {where}")
 
     bus.subscribe(OBS, observation_t, on_obs)

@@ -11,6 +11,11 @@ or its EPISODE_END event is seen. Incomplete episodes (e.g. a truncated log) are
 one stderr line each, and listed in meta["dropped"]. Frame s is observation s paired with
 the action executed next (observation s+1's last_action; droid_kitchen: its 7 joint velocities
 plus the gripper position (gripper_command + 1) / 2, 8 values). Formats and labels: docs/data.md.
+--images also keeps the camera frames (RESTEER_IMAGE_<CAMERA>, image_t): frame s gets, per camera, the
+image_t of observation s's own sim, env, episode and step (the last one of a step wins), stored as the
+sim's JPEG bytes, or PNG for raw RGB frames; an episode missing one is dropped (record with the sim's
+--camera-hz at the control rate: the collectors' --cameras flag does). Without --images the output is
+what it always was, byte for byte.
 stdout: the path written; stderr: warnings, dropped episodes, a summary line.
 """
 from __future__ import annotations
@@ -25,14 +30,52 @@ import cli
 import dataset
 from cli import UserError
 import lcmlog
+import png
 
-from resteer import event_t, observation_t, sim_info_t
+from resteer import event_t, image_t, observation_t, sim_info_t
 
 SOURCES = ("demo", "steergen", "srbc")          # frame/episode `source` codes 0, 1, 2
 CONVERTER_VERSION = 2      # 2: no episode_env_id (byte-identical datasets from re-collected demos)
 DECODE = {"RESTEER_OBS": observation_t, "RESTEER_EVENT": event_t, "RESTEER_SIM_INFO": sim_info_t}
 JOINT_VELOCITY_SCENES = ("droid_kitchen", "droid_real")   # 8-D actions: 7 joint velocities + gripper 0..1
 STATE = ("time_s", "qpos", "qvel", "qacc_warmstart", "ctrl", "act", "mocap_pos", "mocap_quat")
+IMAGE_PREFIX = "RESTEER_IMAGE_"   # + the camera name in capitals (sim/channels.h)
+CAMERA_HZ = {"libero_goal": 20, "droid_kitchen": 15}   # the scenes' control rates: a frame every step
+CAMERA_SIZES = (128, 256)         # the collectors' --camera-size range, px
+
+
+# ---------------------------------------------------------------- recording camera frames (collectors)
+def parse_cameras(flag: str, text: str) -> list[str]:
+    """The camera names of a collector's --cameras (comma list; "" = none); UserError if malformed."""
+    names = [c.strip() for c in text.split(",")] if text else []
+    if any(not c or not c.replace("_", "").isalnum() for c in names) or len(set(names)) != len(names):
+        raise UserError(f"{flag} {text!r}: want a comma list of distinct camera names, e.g. agentview,wrist")
+    return names
+
+
+def check_camera_flags(cameras: str, camera_size: int) -> None:
+    parse_cameras("--cameras", cameras)
+    cli.in_range("--camera-size", camera_size, *CAMERA_SIZES)
+
+
+def sim_camera_args(cameras: str, camera_size: int, scene: str = "libero_goal") -> list[str]:
+    """The resteer-sim flags publishing these cameras at every control step ([] without cameras)."""
+    if not cameras:
+        return []
+    return ["--cameras", cameras, "--camera-hz", str(CAMERA_HZ.get(scene, 20)), "--camera-size", str(camera_size)]
+
+
+def subscribe_images(bus, cameras: str, keep) -> None:
+    """Calls keep(channel, data, img) for every decodable image_t of these cameras on the bus (the
+    collectors record the ones of their own episodes next to the observations)."""
+    def on_image(ch, data):
+        try:
+            img = image_t.decode(data)
+        except Exception:  # counted nowhere: a broken frame drops its episode at conversion
+            return
+        keep(ch, data, img)
+    for cam in parse_cameras("--cameras", cameras):
+        bus.subscribe_raw(IMAGE_PREFIX + cam.upper(), on_image)
 
 
 @dataclass
@@ -42,6 +85,7 @@ class Args:
     source: str = "demo"         # where the episodes come from: demo, steergen or srbc
     only_success: bool = False   # keep only episodes that succeeded at their final instruction
     progress: bool = False       # \r event counter on stderr
+    images: bool = False         # keep the camera frames (RESTEER_IMAGE_*) of every frame
 
     def check(self) -> None:
         if not self.inputs:
@@ -62,6 +106,7 @@ class Episode:
     obs: dict = field(default_factory=dict)  # step -> observation (the last one of a step wins)
     replaced: int = 0            # re-published steps replaced
     last: int = -1               # highest step seen
+    images: dict = field(default_factory=dict)  # (camera, step) -> image_t (the last one wins); with --images
 
 
 def find_logs(inputs: list[str]) -> list[tuple[str, str]]:
@@ -83,9 +128,11 @@ def find_logs(inputs: list[str]) -> list[tuple[str, str]]:
 PROGRESS = cli.Progress()   # the event counter of --progress (one line per ~5 s when stderr is no terminal)
 
 
-def read_episodes(path: str, stats: dict, infos: dict, progress: str | None, on_close) -> str | None:
+def read_episodes(path: str, stats: dict, infos: dict, progress: str | None, on_close,
+                  images: bool = False) -> str | None:
     """Streams one log: calls on_close(episode) for every episode seen (complete or not),
-    as soon as it is over; returns the damage message (or None)."""
+    as soon as it is over; returns the damage message (or None). images: keep the image_t frames
+    (an episode's frames come after its observation of the same step)."""
     open_eps: dict[tuple, Episode] = {}
     seen: dict[tuple, int] = {}
 
@@ -103,6 +150,8 @@ def read_episodes(path: str, stats: dict, infos: dict, progress: str | None, on_
             if progress is not None and n % 2000 == 0:
                 PROGRESS(f"{progress} {n} events".ljust(79))
             t = DECODE.get(ev.channel)
+            if t is None and images and ev.channel.startswith(IMAGE_PREFIX):
+                t = image_t
             if t is None:
                 continue
             try:
@@ -114,6 +163,12 @@ def read_episodes(path: str, stats: dict, infos: dict, progress: str | None, on_
                 infos.setdefault(m.sim_id, m)
                 continue
             key = (m.sim_id, m.env_id, m.episode_id)
+            if t is image_t:
+                stats["images"] = stats.get("images", 0) + 1
+                ep = open_eps.get(key)
+                if ep is not None and not ep.over and ep.end is None:
+                    ep.images[(m.camera, m.step)] = m
+                continue
             if t is event_t:
                 stats["lcm_events"] += 1
                 if m.type in (event_t.EPISODE_START, event_t.STATE_SET):
@@ -149,6 +204,39 @@ def problem(ep: Episode) -> str | None:
     if steps[-1] - steps[0] + 1 != len(steps):
         return f"{steps[-1] - steps[0] + 1 - len(steps)} missing steps (lost messages?)"
     return None
+
+
+def image_bytes(img) -> bytes:
+    """The stored form of one image_t: the sim's JPEG bytes as they are, raw RGB as PNG (lossless)."""
+    if img.encoding == image_t.JPEG:
+        return bytes(img.data)
+    if img.encoding == image_t.RAW_RGB and img.size == img.width * img.height * 3:
+        return png.encode(np.frombuffer(bytes(img.data), np.uint8).reshape(img.height, img.width, 3))
+    raise ValueError(f"camera {img.camera} step {img.step}: encoding {img.encoding}, {img.size} bytes "
+                     f"for {img.width}x{img.height}")
+
+
+def frame_images(ep: Episode) -> tuple[dict, dict] | str:
+    """({camera: [bytes per frame]}, {camera: [height, width]}) of an episode's frames, or why not."""
+    steps = sorted(ep.obs)[:-1]          # the frames; the final observation needs no image
+    cams = sorted({c for c, _ in ep.images})
+    if not cams:
+        return "no camera frames (record with the sim's --cameras; collectors: --cameras)"
+    out, sizes = {}, {}
+    for cam in cams:
+        imgs = [ep.images.get((cam, s)) for s in steps]
+        missing = [s for s, i in zip(steps, imgs) if i is None]
+        if missing:
+            return (f"{len(missing)} frames without a '{cam}' camera frame (first: step {missing[0]}; "
+                    "record with --camera-hz at the control rate)")
+        if len({(i.width, i.height) for i in imgs}) != 1:
+            return f"camera '{cam}' changes size within the episode"
+        try:
+            out[cam] = [image_bytes(i) for i in imgs]
+        except ValueError as e:
+            return str(e)
+        sizes[cam] = [imgs[0].height, imgs[0].width]
+    return out, sizes
 
 
 def layout_of(o) -> dict:
@@ -221,11 +309,19 @@ def episode_arrays(ep: Episode, source: int) -> tuple[dict, dict]:
     return frames, episode
 
 
-def summarize(ep: Episode, source: int) -> dict:
+def summarize(ep: Episode, source: int, images: bool = False) -> dict:
     """What convert needs of one episode (its arrays if usable), so its messages can go."""
     r = {"key": ep.key, "order": ep.order, "why": problem(ep), "replaced": ep.replaced}
+    if r["why"] is None and images:
+        got = frame_images(ep)
+        if isinstance(got, str):
+            r["why"] = got
+        else:
+            r["images"], r["image_sizes"] = got
     if r["why"] is None:
         r["layout"] = layout_of(ep.obs[min(ep.obs)])
+        if images:
+            r["layout"]["cameras"] = r["image_sizes"]
         r["pairs"] = {o.task_index: o.instruction for o in ep.obs.values() if o.task_index >= 0}
         try:
             r["frames"], r["episode"] = episode_arrays(ep, source)
@@ -246,12 +342,13 @@ def convert(args: Args) -> tuple[dict, dict]:
              "undecodable": {}, "replaced_steps": 0, "episodes_seen": 0, "not_success": 0}
     infos: dict = {}
     files, dropped, frames, episodes, sims, names = [], [], [], [], [], []
-    layout, instr = None, {}
+    layout, instr, images = None, {}, {}
     for i, (path, name) in enumerate(logs):
         tag = f"[{i + 1}/{len(logs)}] {name}" if args.progress else None
         recs: list[dict] = []
         n0 = stats["lcm_events"]
-        damage = read_episodes(path, stats, infos, tag, lambda ep: recs.append(summarize(ep, source)))
+        damage = read_episodes(path, stats, infos, tag, lambda ep: recs.append(summarize(ep, source, args.images)),
+                               images=args.images)
         # no file checksum: logs hold wall-clock utimes, and the same seeds must give the same bytes
         files.append({"name": name, "lcm_events": stats["lcm_events"] - n0, "damage": damage})
         if damage:
@@ -262,7 +359,7 @@ def convert(args: Args) -> tuple[dict, dict]:
             if why and why.startswith("incomplete") and damage:
                 why += "; log damaged"
             if why is None and layout is not None and r["layout"] != layout:
-                why = "scene layout (names or sizes) differs from the first episode"
+                why = "scene layout (names or sizes, or cameras with --images) differs from the first episode"
             if why is None and any(instr.get(t, text) != text for t, text in r["pairs"].items()):
                 why = "task index / instruction pairs contradict earlier episodes"
             if why is not None:
@@ -279,6 +376,9 @@ def convert(args: Args) -> tuple[dict, dict]:
             stats["replaced_steps"] += r["replaced"]
             frames.append(r["frames"])
             episodes.append(r["episode"])
+            if args.images:
+                for cam, imgs in r["images"].items():
+                    images.setdefault(cam, []).extend(imgs)
             sims.append(key[0])
             names.append(name)
     if args.progress:
@@ -293,6 +393,8 @@ def convert(args: Args) -> tuple[dict, dict]:
     counts = np.array([len(f["step"]) for f in frames], np.int64)
     arrays["episode_frame_start"] = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
     arrays["episode"] = np.repeat(np.arange(len(episodes), dtype=np.int32), counts)
+    for cam, imgs in images.items():
+        arrays.update(dataset.pack_images(cam, imgs))
     # task texts: observed (index, instruction) pairs, completed by the sim's sim_info_t
     n_tasks = layout["n_tasks"]
     tasks, task_names = [instr.get(t, "") for t in range(n_tasks)], [""] * n_tasks
@@ -301,12 +403,19 @@ def convert(args: Args) -> tuple[dict, dict]:
         task_names = list(info.task_names)
         tasks = [t or text for t, text in zip(tasks, info.task_instructions)]
     stats.update(episodes=len(episodes), frames=int(counts.sum()), dropped=len(dropped))
-    opts = {k: v for k, v in asdict(args).items() if k not in ("inputs", "out", "progress")}
+    opts = {k: v for k, v in asdict(args).items() if k not in ("inputs", "out", "progress", "images")}
+    if args.images:     # only then: a dataset without images keeps its bytes (and format_version 1)
+        opts["images"] = True
+        stats["images"] = stats.get("images", 0)
     meta = {k: layout[k] for k in ("scene", "object_names", "fixture_names", "fixture_joint_names")}
     meta.update(kind="frames", converter="tools/log_to_dataset.py", converter_version=CONVERTER_VERSION,
                 task_instructions=tasks, task_names=task_names, source_names=list(SOURCES),
                 episode_sim_ids=sims, episode_files=names, files=files, dropped=dropped,
                 counts=stats, options=opts)
+    if args.images:
+        meta["images"] = {"cameras": sorted(images), "size": {c: layout["cameras"][c] for c in sorted(images)},
+                          "storage": "JPEG (the sim's bytes) or PNG (raw RGB frames) file per frame and camera",
+                          "aligned": "frame s: the image_t of observation s's sim, env, episode and step"}
     return arrays, meta
 
 
@@ -332,10 +441,12 @@ if __name__ == "__main__":
     p.add_argument("--out", required=True, help="dataset file to write (.rsd.zst; required)")
     p.add_argument("--source", choices=SOURCES, default="demo", help="origin of the episodes (default: 'demo')")
     p.add_argument("--only-success", action="store_true", help="keep only successful episodes (default: keep all)")
+    p.add_argument("--images", action="store_true", help="keep the camera frames (RESTEER_IMAGE_*) of every "
+                   "frame; episodes missing one are dropped (default: no images)")
     p.add_argument("--no-progress", action="store_true", help="no progress counter on stderr (default: a counter when stderr is a terminal)")
     a = p.parse_args()
     args = cli.check_args(Args(a.inputs, a.out, a.source, a.only_success,
-                               progress=sys.stderr.isatty() and not a.no_progress))
+                               progress=sys.stderr.isatty() and not a.no_progress, images=a.images))
     try:
         sys.exit(main(args))
     except UserError as e:

@@ -18,8 +18,9 @@ count, or two entries of one checkpoint, protocol and seed disagree.
 Over training seeds: `add --group NAME --train-seed N` marks an entry as training seed N of a
 method (entries without them, as all older ones, are single results). `table` then appends an "Over
 training seeds" table (tools/seed_report.py's numbers) for every group with >= 2 entries on one
-protocol: seeds, steerability mean ± SE over seeds, and the paired difference to the reference
-group of that protocol, over seeds (paired by train seed) and over the j != i cells. The reference
+protocol (whose entries then have no row of their own in the headline table; `table --all` shows
+them): seeds, steerability mean ± SE over seeds, and the paired difference to the reference group of
+that protocol, over seeds (paired by train seed) and over the j != i cells. The reference
 is the group named by the index's top-level "reference" field (edit index.json) if it has entries on
 that protocol, else the protocol's first group in index order. Without groups the table is as before.
 """
@@ -148,10 +149,23 @@ def check(args) -> int:
     return 1 if problems else 0
 
 
-def table(index: dict) -> str:
+def seeded(index: dict) -> set:
+    """(protocol, group) of the groups with >= 2 entries (shown in the over-seeds table)."""
+    n: dict = {}
+    for e in index["results"]:
+        if e.get("group"):
+            n[(e["protocol"], e["group"])] = n.get((e["protocol"], e["group"]), 0) + 1
+    return {k for k, c in n.items() if c >= 2}
+
+
+def table(index: dict, all_rows: bool = False) -> str:
+    """The headline table: single results (all_rows: every entry, training seeds too), then the
+    over-seeds table of the groups."""
     rows = ["| result | method | checkpoint (sha256) | protocol, rollouts | steerability (j != i) | single-task (j = i, k = 0) |",
             "|---|---|---|---|---|---|"]
-    for e in index["results"]:
+    groups = seeded(index)
+    shown = [e for e in index["results"] if all_rows or (e["protocol"], e.get("group")) not in groups]
+    for e in shown:
         label = e["label"] + (" [oracle]" if e["oracle"] else "")
         rows.append(f"| [{label}]({Path(e['summary']).relative_to('docs').as_posix()}) | {e['method']} | "
                     f"`{e['checkpoint']}` ({e['weights_sha256'][:12]}) | {e['protocol']}, {e['num_rollouts']:,} | "
@@ -161,6 +175,10 @@ def table(index: dict) -> str:
     _, notes = steer_scores.oracle_labels([e["label"] for e in index["results"]],
                                           [e["oracle_reason"] if e["oracle"] else "" for e in index["results"]])
     rows += [""] + notes
+    hidden = len(index["results"]) - len(shown)
+    if hidden:
+        rows += ["", f"{hidden} more entries are training seeds of the groups below (one row per group); each is in "
+                 "docs/results/index.json, all rows: `tools/results_index.py table --all`."]
     text = "\n".join(rows).rstrip() + "\n"
     seeds = seeds_table(index)
     return text + "\n" + seeds if seeds else text
@@ -209,7 +227,7 @@ def seeds_table(index: dict) -> str:
 
 
 def show_table(args) -> int:
-    text = table(load())
+    text = table(load(), all_rows=args.all)
     if not args.write:
         sys.stdout.write(text)
         return 0
@@ -238,6 +256,8 @@ def main(argv=None) -> int:
     sub.add_parser("check", help="verify every entry (exit 1 on a problem)")
     t = sub.add_parser("table", help="the headline table")
     t.add_argument("--write", default="", help="a markdown file to write it into (default: stdout)")
+    t.add_argument("--all", action="store_true", help="a row for every entry, training seeds too (default: one "
+                   "row per group of training seeds, in the over-seeds table)")
     args = p.parse_args(argv)
     try:
         return {"add": add, "check": check, "table": show_table}[args.cmd](args)

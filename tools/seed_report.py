@@ -128,6 +128,19 @@ def check_distinct(label: str, runs: list[Run]) -> None:
 
 
 # ---------------------------------------------------------------------------- numbers
+# Student t 0.975 quantiles by degrees of freedom (more than 30: the normal 1.96)
+T975 = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131,
+        2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042]
+
+
+def ci95(mean: float, se: float, n: int) -> list | None:
+    """The 95 % interval mean ± t(0.975, n - 1) x se (None below 2 values)."""
+    if n < 2 or not (math.isfinite(mean) and math.isfinite(se)):
+        return None
+    t = T975[n - 2] if n - 1 <= len(T975) else 1.96
+    return [mean - t * se, mean + t * se]
+
+
 def over(values) -> dict:
     """{per_seed, mean, se, n}: mean and SE (std ddof=1 / sqrt(n); nan below 2) of the finite values."""
     x = np.asarray(values, float)
@@ -176,10 +189,11 @@ def delta(ref: list[Run], runs: list[Run]) -> dict:
     if len(ref) == len(runs):
         a, b = (np.array([score(r) for r in g], float) for g in (ref, runs))
         d["over_seeds"] = over(b - a)
+        d["over_seeds"]["ci95"] = ci95(d["over_seeds"]["mean"], d["over_seeds"]["se"], d["over_seeds"]["n"])
     keys = set.intersection(*(set(k for k in r.rates if cross(k)) for r in ref + runs)) if ref + runs else set()
     mean = lambda g: {k: float(np.mean([r.rates[k] for r in g])) for k in keys}  # noqa: E731
     m, se, n = steer_scores.paired(mean(ref), mean(runs))
-    d["over_cells"] = {"mean": m, "se": se, "cells": n}
+    d["over_cells"] = {"mean": m, "se": se, "cells": n, "ci95": ci95(m, se, n)}
     return d
 
 
@@ -204,7 +218,7 @@ def markdown(rep: dict) -> str:
     ref = rep["reference"]
     labels, notes = steer_scores.oracle_labels([m["label"] for m in rep["methods"]], [m["oracle"] for m in rep["methods"]])
     lines = [f"| method | seeds | steerability (j != i) | per seed | Δ vs {ref}, over seeds | Δ vs {ref}, over cells "
-             "| single-task (j = i, k = 0) | weakest task |", "|---" * 8 + "|"]
+             "| single-task (j = i, k = 0) | weakest task | 95 % interval of Δ: over seeds; over cells |", "|---" * 9 + "|"]
     for label, m in zip(labels, rep["methods"]):
         s, st, d = m["steerability"], m["single_task"], m["delta"]
         ds, dc = (d or {}).get("over_seeds"), (d or {}).get("over_cells")
@@ -213,12 +227,14 @@ def markdown(rep: dict) -> str:
             fmt(ds["mean"], ds["se"], "+") if ds else "—",
             (fmt(dc["mean"], dc["se"], "+") + f" ({dc['cells']} cells)") if dc and dc["cells"] else "—",
             fmt(st["mean"], st["se"]) if st else "—",
-            f"{st['weakest']['task']} ({st['weakest']['mean']:.3f})" if st and st["weakest"] else "—"]) + " |")
+            f"{st['weakest']['task']} ({st['weakest']['mean']:.3f})" if st and st["weakest"] else "—",
+            "; ".join(f"[{c[0]:+.3f}, {c[1]:+.3f}]" if c else "—" for c in ((ds or {}).get("ci95"), (dc or {}).get("ci95")))
+            if d else "—"]) + " |")
     src = {m["single_task_from"] for m in rep["methods"]}
     lines += ["", "steerability: mean over training seeds ± SE over seeds (std ddof=1 / sqrt(seeds)); Δ over seeds: "
               "mean of (score - reference score) per training seed ± its SE; Δ over cells: per (source, target, k) "
               "cell with j != i, the mean over seeds minus the reference's mean over seeds, mean ± SE over the cells "
-              "(paired SE); single-task: mean over seeds, from "
+              "(paired SE); 95 % interval: Δ ± t(0.975, n - 1) x SE (n seeds; cells: 1.96 x SE); single-task: mean over seeds, from "
               + " and ".join(sorted({"single": "the --single summaries", "grid": "the grid's j = i, k = 0 cells"}[x]
                                     for x in src))]
     few = [m["label"] for m in rep["methods"] if m["seeds"] < 3]

@@ -3,6 +3,7 @@
     build/resteer-sim --envs 8 --threads 2 &
     .venv/bin/python tools/serve_policy.py --checkpoint ckpt/base &
     .venv/bin/python tools/serve_policy.py --backend openpi --host gpu-box --port 8000 &
+    .venv/bin/python tools/serve_policy.py --policy policy/examples/toy_policy.py:ToyPolicy &   # your own
 
 Reactive and stateless about instructions: whenever an observation says an env has
 no queued actions (episode start, after --n-execute actions, right after a switch),
@@ -22,12 +23,17 @@ A backend that needs cameras (openpi, docs/openpi.md) gets the frames of the
 observation's own episode and step (RESTEER_IMAGE_<CAMERA>): an observation waits
 up to --camera-timeout-s for them. An unreachable or dropped openpi server keeps
 the observations pending (one error line per outage) and is retried with backoff.
+--policy module:Class (or path/to/file.py:Class; backend "python", tools/policy_api.py,
+docs/own_policy.md) serves a Python policy object in-process: infer(obs) -> {"actions": (H, D)} with
+obs the openpi map's keys (the same dict an openpi server would get), sample(obs, n, seed) for CMI.
+Its replies are checked as openpi's are; a failing or malformed one is that observation's error.
 --auth-key FILE (tools/auth.py, docs/deploy.md "Threat model and authentication"): chunks and
 events are signed (RESTEER_SIGNED_<X>), and only signed, fresh, non-replayed observations and
 camera frames are served; plain, replayed or badly signed ones are refused and counted.
 """
 from __future__ import annotations
 
+import json
 import signal
 import sys
 import threading
@@ -39,7 +45,7 @@ import numpy as np
 
 import cli
 from cli import UserError
-from openpi_backend import Unavailable, load_map
+from openpi_backend import ACTION_SPACES, BadReply, ImageCache, Unavailable, build_request, check_reply, load_map
 from auth import open_bus
 from simbus import (ACTION, EVENT, IMAGE_PREFIX, OBS, POLICY_INFO, SAMPLE_REPLY, SAMPLE_REQUEST, Bus, answers,
                     decode, now_us, peek_observation)
@@ -51,7 +57,9 @@ from resteer import (action_chunk_t, action_sample_reply_t, action_sample_reques
 @dataclass
 class Args:
     checkpoint: str = "ckpt/base"  # local policy checkpoint directory
-    backend: str = "local"         # local | openpi
+    backend: str = "local"         # local | openpi | python (= --policy)
+    policy: str = ""               # your Python policy: module:Class or path/to/file.py:Class (backend python; docs/own_policy.md)
+    policy_kwargs: str = ""        # --policy: the class's keyword arguments as a JSON object ("" = none)
     host: str = "localhost"        # openpi policy server host
     port: int = 8000               # openpi policy server port
     openpi_map: str = ""           # openpi keys <- our fields: libero ("" = default), droid, or a JSON file (docs/openpi.md)
@@ -70,8 +78,17 @@ class Args:
     auth_key: str = ""             # shared key file (chmod 600): sign chunks and events, serve only signed observations and frames ("" = no authentication; docs/deploy.md)
 
     def check(self) -> None:
-        cli.choice("--backend", self.backend, ("local", "openpi"))
-        if self.backend == "local":
+        cli.choice("--backend", self.backend, ("local", "openpi", "python"))
+        if self.policy or self.backend == "python":
+            import policy_api
+            if self.backend == "openpi":
+                raise UserError("--policy serves a Python policy (backend python): drop --backend openpi")
+            if not self.policy:
+                raise UserError("--backend python needs --policy module:Class (or path/to/file.py:Class)")
+            policy_api.parse_spec(self.policy)
+            policy_api.parse_kwargs(self.policy_kwargs)
+            load_map(self.openpi_map)
+        elif self.backend == "local":
             cli.checkpoint("--checkpoint", self.checkpoint)
         else:
             cli.in_range("--port", self.port, 1, 65535)
@@ -97,6 +114,11 @@ def policy_info(args: Args) -> policy_info_t:
     if args.backend == "local":
         m.checkpoint = cli.checkpoint("--checkpoint", args.checkpoint)   # a run directory means its policy/
         m.weights_sha256 = cli.weights_sha256(args.checkpoint)
+    elif args.backend == "python":   # the spec (+ its keyword arguments) and its module's source
+        import policy_api
+        kw = policy_api.parse_kwargs(args.policy_kwargs)
+        m.checkpoint = args.policy + (" " + json.dumps(kw, sort_keys=True, separators=(",", ":")) if kw else "")
+        m.weights_sha256 = policy_api.source_sha256(args.policy)
     else:
         m.checkpoint, m.weights_sha256 = f"openpi://{args.host}:{args.port}", ""
     m.noise_scale, m.n_execute, m.seed = float(args.noise_scale), int(args.n_execute), int(args.seed)
@@ -153,6 +175,107 @@ class LocalBackend:
         feats = np.repeat(self.features([o]), len(instructions), axis=0)
         tokens = self.model.tokenize(instructions)
         return self.model.sample(feats, tokens, n=n, seed=seed)
+
+
+class OptionalImages(ImageCache):
+    """--policy's camera frames: waited for only from sims that publish them (seen one); the observations
+    of a sim that sends none within --camera-timeout-s are served without the image keys."""
+    optional = True
+
+    def __init__(self, cameras):
+        super().__init__(cameras)
+        self.senders, self.without = set(), set()   # sim ids that sent frames / that publish none
+
+    def add(self, ch, img) -> None:
+        super().add(ch, img)
+        if img.sim_id not in self.senders:
+            if len(self.senders) >= MAX_REPORTED:   # bounded under a flood of forged ids
+                self.senders.clear()
+            self.senders.add(img.sim_id)
+            self.without.discard(img.sim_id)
+
+
+class PolicyFailed(ValueError):
+    what = "policy"   # the policy raised: reported once per env and episode, as a malformed reply is
+
+
+class PythonBackend:
+    """--policy module:Class (tools/policy_api.py): a Python policy object in-process, one infer(obs)
+    per observation with the openpi map's request dict (openpi_backend.build_request); its reply is
+    checked as an openpi server's (check_reply: (H, dim), finite, in [-1, 1] within 1e-3, clipped)."""
+    batched = False
+
+    def __init__(self, args):
+        import policy_api
+        self.api, self.spec = policy_api, args.policy
+        self.map = load_map(getattr(args, "openpi_map", ""))
+        out = self.map["outputs"]
+        self.dim, self.action_space, self.n_execute = out["dim"], ACTION_SPACES[out["action_space"]], out["n_execute"]
+        self.cameras = sorted({s["camera"] for s in self.map["inputs"].values() if "camera" in s})
+        self.images = OptionalImages(self.cameras)
+        self.no_images = dict(self.map, inputs={k: s for k, s in self.map["inputs"].items() if "camera" not in s})
+        self.prompt_keys = [k for k, s in self.map["inputs"].items() if "text" in s]
+        self.policy = policy_api.load_policy_class(args.policy, policy_api.parse_kwargs(getattr(args, "policy_kwargs", "")))
+        self.episodes: set = set()   # (sim, env, episode) already inferred for: reset() once per new episode
+
+    def request(self, o, prompt: str | None = None) -> dict:
+        frames = self.images.get(o, stale_ok=True) if self.cameras else {}
+        if frames is None:
+            if o.sim_id in self.images.senders:
+                raise ValueError(f"no camera frames ({', '.join(self.cameras)}) for episode {o.episode_id} "
+                                 f"step {o.step}")
+            return build_request(self.no_images, o, {}, prompt)   # this sim publishes no cameras
+        return build_request(self.map, o, frames, prompt)
+
+    def call(self, name: str, *a):
+        try:
+            return getattr(self.policy, name)(*a)
+        except Exception as e:
+            raise PolicyFailed(f"policy {self.spec}: {name}() raised {self.api._last(e)}") from None
+
+    def chunks(self, obs: list, seeds: list[int]) -> np.ndarray:
+        """(B, horizon, dim), one infer per observation; seeds are unused (infer takes none)."""
+        out = []
+        for o in obs:
+            req = self.request(o)
+            key = (o.sim_id, o.env_id, o.episode_id)
+            if key not in self.episodes:
+                if len(self.episodes) >= MAX_REPORTED:
+                    self.episodes.clear()
+                self.episodes.add(key)
+                if callable(getattr(self.policy, "reset", None)):
+                    self.call("reset")
+            out.append(self.check(self.call("infer", req)))
+        return np.stack(out)
+
+    def check(self, reply) -> np.ndarray:
+        if isinstance(reply, dict) and "actions" in reply:
+            try:
+                dtype = np.asarray(reply["actions"]).dtype
+            except Exception:   # ragged lists, objects numpy cannot take
+                dtype = np.dtype(object)
+            if dtype.kind not in "fiu":
+                raise BadReply(f"policy {self.spec}: infer() returned actions of dtype {dtype}, want numbers")
+        try:
+            return check_reply(reply, self.dim)
+        except BadReply as e:
+            raise BadReply(f"policy {self.spec}: infer() returned {e}") from None
+
+    def samples(self, o, instructions: list[str], n: int, seed: int) -> np.ndarray:
+        """(L, n, horizon, dim): sample(obs, n, seed) per instruction ("prompt" = it), the same seed for each."""
+        if not callable(getattr(self.policy, "sample", None)):
+            raise ValueError(f"policy {self.spec} has no sample(obs, n, seed) method: sample requests (CMI) need it")
+        base = self.request(o)
+        out = []
+        for text in instructions:
+            a = self.call("sample", dict(base, **{k: text for k in self.prompt_keys}), int(n), int(seed))
+            try:
+                out.append(self.api.check_samples(a, n, self.dim))
+            except ValueError as e:
+                raise BadReply(f"policy {self.spec}: {e}") from None
+        if len({a.shape for a in out}) != 1:
+            raise BadReply(f"policy {self.spec}: sample() returned different horizons within one request")
+        return np.stack(out)
 
 
 MAX_REPORTED = 10_000   # (sim, env, episode, what) keys remembered for "said once per episode"
@@ -241,8 +364,19 @@ class Server:
         """True: o's camera frames are here (or not needed); False: wait; None: timed out, none usable."""
         if self.images is None or self.images.get(o):
             return True
+        optional = getattr(self.images, "optional", False)   # --policy: images only from sims that send them
+        if optional and o.sim_id in self.images.without:
+            return True
         if now - t0 < self.args.camera_timeout_s:
             return False
+        if optional and o.sim_id not in self.images.senders:
+            if len(self.images.without) >= MAX_REPORTED:
+                self.images.without.clear()
+            self.images.without.add(o.sim_id)
+            print(f"{self.args.policy_id}: sim {o.sim_id} sent no {'+'.join(self.images.cameras)} frames within "
+                  f"{self.args.camera_timeout_s} s: its observations go to the policy without image keys",
+                  file=sys.stderr)
+            return True
         stale = self.images.get(o, stale_ok=True) is not None
         self.error(o, "camera", f"env {o.sim_id}/{o.env_id} episode {o.episode_id} step {o.step}: no "
                    f"{'+'.join(self.images.cameras)} frame of that step within {self.args.camera_timeout_s} s; "
@@ -333,14 +467,20 @@ class Server:
 
 def main(args: Args) -> int:
     answers(args.answer, None)
+    if args.policy and args.backend in ("local", "python"):   # --policy alone means backend python
+        args = replace(args, backend="python")
+    elif args.backend == "python" or args.policy:
+        raise UserError("--policy module:Class goes with --backend python (or no --backend)")
     bus = open_bus(args.lcm_url, args.auth_key, args.policy_id)   # a bad key file fails before the model loads
     if args.backend == "local":
         backend = LocalBackend(args.checkpoint, args.threads, args.noise_scale)
     elif args.backend == "openpi":
         from openpi_backend import OpenpiBackend
         backend = OpenpiBackend(args)
+    elif args.backend == "python":
+        backend = PythonBackend(args)
     else:
-        raise UserError(f"unknown backend '{args.backend}' (local, openpi)")
+        raise UserError(f"unknown backend '{args.backend}' (local, openpi, python)")
     if args.n_execute < 0:
         raise UserError(f"--n-execute must be >= 0 (0 = the backend's), got {args.n_execute}")
     args = replace(args, n_execute=args.n_execute or getattr(backend, "n_execute", 5))

@@ -26,13 +26,14 @@ import numpy as np
 
 from cli import UserError
 
-from resteer import (action_chunk_t, event_t, image_t, instruction_t, observation_t,
+from resteer import (action_chunk_t, event_t, image_t, instruction2_t, instruction_t, observation_t,
                      physics_state_t, policy_info_t, sim_command_t, sim_info_t)
 
 # channel -> type (docs/messages.md); logs store no types, this table is the contract
 OBS = "RESTEER_OBS"
 ACTION = "RESTEER_ACTION"
 INSTRUCTION = "RESTEER_INSTRUCTION"
+INSTRUCTION2 = "RESTEER_INSTRUCTION2"   # instruction2_t: a switch that drops or finishes the queued actions
 SIM_CMD = "RESTEER_SIM_CMD"
 SIM_INFO = "RESTEER_SIM_INFO"
 EVENT = "RESTEER_EVENT"
@@ -40,7 +41,7 @@ SAMPLE_REQUEST = "RESTEER_SAMPLE_REQUEST"
 SAMPLE_REPLY = "RESTEER_SAMPLE_REPLY"
 IMAGE_PREFIX = "RESTEER_IMAGE_"
 POLICY_INFO = "RESTEER_POLICY_INFO"
-CHANNEL_TYPES = {OBS: observation_t, ACTION: action_chunk_t, INSTRUCTION: instruction_t,
+CHANNEL_TYPES = {OBS: observation_t, ACTION: action_chunk_t, INSTRUCTION: instruction_t, INSTRUCTION2: instruction2_t,
                  SIM_CMD: sim_command_t, SIM_INFO: sim_info_t, EVENT: event_t, POLICY_INFO: policy_info_t}
 
 

@@ -31,6 +31,9 @@ said). Re-running the same command resumes every stage and gives identical outpu
 {collect/rollouts.jsonl, collect/logs/*.lcmlog.zst, collect.json, mix.json, srbc.rsd.zst,
 ckpt/, round.json}, each with the resolved configuration and a format version.
 stdout: one JSON line (the final checkpoint, per round: rollouts, kept, episodes, checkpoint).
+--cameras agentview,wrist also records the rollouts' frames of those cameras (RESTEER_IMAGE_<CAMERA>) and
+writes srbc.rsd.zst with them (log_to_dataset.py --images): start the sims with
+`--cameras agentview,wrist --camera-hz 20 --camera-size 224` (a frame every control step). Without it nothing changes.
 """
 from __future__ import annotations
 
@@ -105,6 +108,7 @@ class Args:
     lcm_url: str = ""              # LCM provider ("" = LCM default)
     sims: str = ""                 # comma list of sim ids to use ("" = every sim on the bus)
     discover_s: float = 3.0        # wait this long for sims before collecting
+    cameras: str = ""              # comma list of cameras to record (the sims must publish them every step; "" = none)
     stop_after: str = ""           # select | collect | mix: stop the last round after this stage
 
     def check(self) -> None:
@@ -113,6 +117,7 @@ class Args:
         cli.checkpoint("--init", self.init)
         if self.collect_checkpoint:
             cli.checkpoint("--collect-checkpoint", self.collect_checkpoint)
+        log_to_dataset.parse_cameras("--cameras", self.cameras)
         if not self.policy:
             raise UserError("--policy: serve, bus or a command")
         if self.policy == "bus" and self.rounds > 1:
@@ -291,6 +296,13 @@ def stop_policy(proc) -> None:
     procs.stop(proc, 10)
 
 
+def keep_image(ev, ch: str, data: bytes, img) -> None:
+    """--cameras: a camera frame of a running rollout goes into its recorded log (after its observation)."""
+    ro = ev.running.get((img.sim_id, img.env_id))
+    if ro is not None and ro["episode"] == img.episode_id and 0 <= img.step <= ev.args.step_limit:
+        ev.keep(ro, img.step, ch, data)
+
+
 def collect(args: Args, sel: dict, rdir: Path, rnd: int, checkpoint: str) -> dict:
     """Runs the round's plan to the end; returns its collect.json content."""
     cdir = rdir / "collect"
@@ -313,6 +325,8 @@ def collect(args: Args, sel: dict, rdir: Path, rnd: int, checkpoint: str) -> dic
         if missing:
             proc = start_policy(args, checkpoint, rdir / "policy.log")
             ev = evaluate.connect(ea, cdir)
+            if args.cameras:
+                log_to_dataset.subscribe_images(ev.bus, args.cameras, lambda ch, data, img: keep_image(ev, ch, data, img))
             if ev.tasks != sel["tasks"]:
                 raise UserError("the sims on the bus have another task list than the selection's inputs")
             while missing:
@@ -337,12 +351,12 @@ def collect(args: Args, sel: dict, rdir: Path, rnd: int, checkpoint: str) -> dic
 
 
 # ---------------------------------------------------------------------------- 3. labels, 5. fine-tune
-def build_dataset(episodes: list[dict], path: Path, meta_extra: dict, prefix: str = "keep") -> dict:
+def build_dataset(episodes: list[dict], path: Path, meta_extra: dict, prefix: str = "keep", images: bool = False) -> dict:
     """The episodes' logs as one `srbc` dataset; checks frames before k carry the source, from k on
     the target; prefix "drop" then keeps only the frames from k on."""
     eps = sorted(episodes, key=lambda e: e["log"])      # the converter's order
     arrays, meta = log_to_dataset.convert(log_to_dataset.Args(inputs=[e["log"] for e in eps], source="srbc",
-                                                              only_success=True))
+                                                              only_success=True, images=images))
     if len(arrays["episode_id"]) != len(eps):
         raise UserError(f"{path}: {len(eps)} episodes selected but {len(arrays['episode_id'])} converted")
     for n, e in enumerate(eps):
@@ -392,7 +406,8 @@ def main(args: Args) -> dict:
     ratio = parse_ratio(args.ratio)
     out = Path(args.out)
     sel = select(args)
-    config = {**{k: v for k, v in asdict(args).items() if k not in RUNTIME}, **sel["inputs"],
+    config = {**{k: v for k, v in asdict(args).items() if k not in RUNTIME and (k != "cameras" or v)},  # runs from
+              **sel["inputs"],                                               # before --cameras resume
               "format_version": FORMAT_VERSION}
     cfg_path = out / "config.json"
     if cfg_path.exists() and json.loads(cfg_path.read_text()) != json.loads(json.dumps(config)):
@@ -425,7 +440,7 @@ def main(args: Args) -> dict:
                 "pools": report, "episodes": chosen}
         mixm["dataset"] = build_dataset(chosen, rdir / "srbc.rsd.zst", {"config": config, "round": rnd,
                                                                         "format_version": FORMAT_VERSION},
-                                        args.prefix)
+                                        args.prefix, images=bool(args.cameras))
         write_json(rdir / "mix.json", mixm)
         if last and args.stop_after == "mix":
             break

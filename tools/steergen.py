@@ -4,6 +4,10 @@ r"""SteerGen: stage-aware bridges from states of task A to matched states of tas
     .venv/bin/python tools/steergen.py --demos data/demos.rsd.zst --mode stage_matched --follow-target \
         --select cmi --tuples results/cmi/low_cmi.json --out data/steergen_stage
     .venv/bin/python tools/dataset.py data/steergen/steergen.rsd.zst
+    # on a cluster: N shards (same flags plus --shard I/N, each its own --out), then join them
+    .venv/bin/python tools/steergen.py --demos data/demos.rsd.zst --shard 0/2 --out data/steergen.0   # and 1/2 -> .1
+    .venv/bin/python tools/steergen.py --demos data/demos.rsd.zst --merge-shards data/steergen.0,data/steergen.1 \
+        --out data/steergen
 
 Plans bridges between demo states, restores A's physics state in the sim with B's instruction
 (SET_STATE at A's step), tracks the waypoints closed-loop from the measured pose (one action per
@@ -13,8 +17,21 @@ then up to --settle-steps at the last one), and CLOSEs the episode. Kept bridges
 (<out>/logs/<id>.lcmlog.zst: SIM_INFO, the SET_STATE command, the env's observations, actions and
 events); the selected ones become <out>/steergen.rsd.zst (source "steergen"), every frame labelled
 with B's instruction. <out>/manifest.json holds the config and every bridge; re-running the same
-command skips finished bridges (bridge i of the plan always runs in env i % n_envs, so a resumed
-run gives the same manifest and dataset bytes). stdout: a per-pair table, the dataset path.
+command skips finished bridges (bridge i of the plan, or of a --shard's part of it, always runs in env
+i % n_envs, so a resumed run gives the same manifest and dataset bytes). stdout: a per-pair table, the
+dataset path.
+
+--shard I/N runs only bridges I, I + N, I + 2N, ... of the plan (tools/shards.py) into its own --out, a
+normal resumable directory whose manifest records the shard (a re-run into another shard's or an
+unsharded directory is refused); a shard writes no dataset (the selection is over all bridges).
+--merge-shards D0,D1,... (the N shard directories, any order, with the same flags otherwise) checks that
+they are the N complete shards of this run, copies their bridge records and logs into --out and writes
+the manifest and dataset the unsharded run gives, byte for byte (with the same --sim-id, recorded in the
+dataset; no sim is needed). The merged --out is an ordinary unsharded output directory.
+
+--cameras agentview,wrist (--camera-size 128..256, default 224) starts the private sim publishing those cameras
+at every control step, keeps each bridge's frames (RESTEER_IMAGE_<CAMERA>) in its log and writes the
+dataset with them (log_to_dataset.py --images); with --lcm-url the sim must have been started with them.
 
 - step_matched: demo j of A and demo j of B (j < --demo-pairs) at the same step k (--steps);
   gripper as B's first command (--gripper target): closed (+1) into the tasks that push, press or
@@ -59,6 +76,7 @@ import lcmlog
 import log_to_dataset
 import cli
 import procs
+import shards
 from cli import UserError
 from bridge_plan import OBJECT_OF_TASK, parse_pairs, plan, pose_err, quat_dist, select, track_action, waypoints
 from expert import Expert
@@ -69,7 +87,7 @@ from resteer import action_chunk_t, event_t, observation_t, physics_state_t, sim
 FORMAT_VERSION = 1
 # the object each task carries (per task, from the scripts in tools/waypoints.py); 0, 2, 9 carry none
 RUNTIME = ("pairs", "select", "tuples", "max_tuples", "window", "random_keep", "seed", "limit", "envs", "threads",
-           "lcm_url", "sim_id", "timeout_s", "save_every_s")  # may change between resumed runs
+           "lcm_url", "sim_id", "timeout_s", "save_every_s", "merge_shards")  # may change between resumed runs
 
 
 @dataclass
@@ -105,6 +123,10 @@ class Args:
     sim_id: str = "steergen"           # id of the daemon to use
     timeout_s: float = 30.0            # give up if the sim says nothing for this long
     save_every_s: float = 5.0          # manifest flush period while running
+    shard: str = ""                    # I/N: run only every N-th bridge of the plan from the I-th (tools/shards.py); "" = all
+    merge_shards: str = ""             # comma list of the N --shard output dirs of this run: join them into --out
+    cameras: str = ""                  # comma list of cameras to record (e.g. agentview,wrist; "" = none)
+    camera_size: int = 224             # with --cameras: square image size of the private sim, px (128..256)
 
     def check(self) -> None:
         cli.in_file("--demos", self.demos)
@@ -133,6 +155,8 @@ class Args:
         cli.in_range("--threads", self.threads, 1, 256)
         if not self.sim_id:
             raise UserError("--sim-id must not be empty")
+        log_to_dataset.check_camera_flags(self.cameras, self.camera_size)
+        shards.check_flags(self.shard, self.merge_shards)
 
 
 # ---------------------------------------------------------------- execution
@@ -297,8 +321,14 @@ def run_jobs(args: Args, url: str, todo: list, a: dict, meta: dict, finish) -> N
         except OSError as err:   # a full disk is fatal on purpose (UserError passes the bus's guard)
             raise UserError(f"cannot write a bridge's results: {err}") from None
 
+    def on_image(ch, data, img):
+        job = running.get(img.env_id)
+        if img.sim_id == args.sim_id and job is not None and img.episode_id == job.episode:
+            job.events.append((img.utime, ch, data))
+
     bus.subscribe_raw(OBS, on_obs)        # undecodable messages, failing handlers: counted (simbus.Bus)
     bus.subscribe_raw(EVENT, on_event)
+    log_to_dataset.subscribe_images(bus, args.cameras, on_image)
     while running or (budget[0] > 0 and any(queues.values())):
         for env in range(info.n_envs):
             if env not in running and queues.get(env) and budget[0] > 0:
@@ -309,16 +339,69 @@ def run_jobs(args: Args, url: str, todo: list, a: dict, meta: dict, finish) -> N
                             "re-run the same command to resume")
 
 
+def read_manifest(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise UserError(f"{path}: unreadable ({e}); use another --out") from None
+
+
+def other_settings(m: dict, config: dict, ignore: tuple = ()) -> list[str]:
+    """The result-changing settings (not RUNTIME or ignore) in which manifest m differs from config."""
+    old = {"shard": "", "cameras": "", "camera_size": Args.camera_size,   # manifests from before --shard /
+           **m.get("config", {})}                                             # --cameras: unsharded, none
+    old, new = ({k: v for k, v in c.items() if k not in RUNTIME + ignore} for c in (old, config))
+    if m.get("format_version") != FORMAT_VERSION:
+        return ["format"]
+    return sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+
+
 def load_manifest(path: Path, config: dict) -> dict:
     if not path.exists():
         return {"bridges": {}}
-    m = json.loads(path.read_text())
-    old = {k: v for k, v in m.get("config", {}).items() if k not in RUNTIME}
-    new = {k: v for k, v in config.items() if k not in RUNTIME}
-    if m.get("format_version") != FORMAT_VERSION or old != new:
-        diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
-        raise UserError(f"{path} was made with other settings ({', '.join(diff) or 'format'}); use another --out")
+    m = read_manifest(path)
+    diff = other_settings(m, config)
+    if diff == ["shard"]:
+        raise UserError(f"{path} was made with {shards.describe(m['config'].get('shard', ''))}, this run has "
+                        f"{shards.describe(config['shard'])}; use another --out")
+    if diff:
+        raise UserError(f"{path} was made with other settings ({', '.join(diff)}); use another --out")
     return m
+
+
+def merge(args: Args, config: dict, keys: list[str], out: Path, done: dict) -> None:
+    """--merge-shards: the bridge records and logs of the N complete shards of this run into out and done."""
+    dirs = [Path(d) for d in args.merge_shards.split(",")]
+    if out.resolve() in [d.resolve() for d in dirs]:
+        raise UserError(f"--merge-shards: --out {out} is one of the shards; use another --out")
+    ms = []
+    for d in dirs:
+        m = read_manifest(d / "manifest.json")
+        diff = other_settings(m, config, ignore=("shard", "out", "demos"))   # demos_sha256 names the demos
+        if diff:
+            raise UserError(f"--merge-shards: {d} was made with other settings ({', '.join(diff)})")
+        ms.append(m)
+    shards.check_complete("--merge-shards", [m["config"].get("shard", "") for m in ms])
+    digest = shards.keys_sha256(keys)
+    for d, m in zip(dirs, ms):
+        spec = m["config"]["shard"]
+        if m.get("shard", {}).get("plan_sha256") != digest:
+            raise UserError(f"--merge-shards: {d} (--shard {spec}) planned other bridges than this run")
+        if not m.get("complete"):
+            raise UserError(f"--merge-shards: {d} (--shard {spec}) is not complete; re-run its command to finish it")
+        for i in shards.take(keys, spec):
+            rec = m["bridges"].get(i)
+            if rec is None:
+                raise UserError(f"--merge-shards: {d} (--shard {spec}) has no record of bridge {i}")
+            if rec.get("log"):
+                try:
+                    data = (d / rec["log"]).read_bytes()
+                    if not (out / rec["log"]).is_file() or (out / rec["log"]).read_bytes() != data:
+                        lcmlog.write_atomic(str(out / rec["log"]), data)
+                except OSError as e:
+                    raise UserError(f"--merge-shards: cannot copy {d / rec['log']}: {e}") from None
+            done[i] = rec
+    print(f"steergen: merged {len(keys)} bridges from {len(dirs)} shards into {out}", file=sys.stderr)
 
 
 def main(args: Args) -> int:
@@ -335,7 +418,18 @@ def main(args: Args) -> int:
     bridges = plan(a, n_tasks, args)
     if not bridges:
         raise UserError(f"no bridges to plan for --mode {args.mode} --pairs {args.pairs} from {args.demos}")
+    keys = [b["id"] for b in bridges]          # the run's canonical key list: the plan, in plan order
+    shard = {}
+    if args.shard:
+        i_n = shards.parse("--shard", args.shard)
+        shard = {"spec": args.shard, "index": i_n[0], "count": i_n[1], "plan_bridges": len(keys),
+                 "plan_sha256": shards.keys_sha256(keys)}
+        bridges = shards.take(bridges, args.shard)
     done = manifest["bridges"]
+    if args.merge_shards:
+        out.mkdir(parents=True, exist_ok=True)
+        merge(args, config, keys, out, done)
+    # position i in this run's bridge list (the plan, or the shard's part of it) fixes the env: i % n_envs
     todo = [(i, b) for i, b in enumerate(bridges) if b["id"] not in done]
     t0, n_new, dirty, flushed = time.time(), [0], [False], [time.time()]
     prog = cli.Progress()
@@ -348,7 +442,7 @@ def main(args: Args) -> int:
             r["selected"] = i in chosen
         body = {"format": "resteer-steergen", "format_version": FORMAT_VERSION, "config": config,
                 "complete": complete, "planned": len(bridges), "finished": len(results), "selection": summary,
-                "bridges": {i: done[i] for i in sorted(done)}}
+                "bridges": {i: done[i] for i in sorted(done)}, **({"shard": shard} if shard else {})}
         lcmlog.write_atomic(str(out / "manifest.json"), json.dumps(body, indent=1, sort_keys=True).encode() + b"\n")
         manifest.update(body)
 
@@ -375,7 +469,8 @@ def main(args: Args) -> int:
         url, proc = args.lcm_url, None
         if not url:
             url = procs.private_url(7900, 800)
-            proc = procs.start_sim(url, sim_id=args.sim_id, envs=args.envs, threads=args.threads)
+            proc = procs.start_sim(url, sim_id=args.sim_id, envs=args.envs, threads=args.threads,
+                                   extra=log_to_dataset.sim_camera_args(args.cameras, args.camera_size))
         try:
             run_jobs(args, url, todo, a, meta, finish)
         finally:
@@ -387,10 +482,15 @@ def main(args: Args) -> int:
     save(complete)
     report(bridges, done)
     logs = sorted(str(out / done[b["id"]]["log"]) for b in bridges if done.get(b["id"], {}).get("selected"))
-    if not logs:
+    if shard:
+        print(f"steergen: shard {args.shard} {'complete' if complete else 'incomplete (--limit); re-run to finish'};"
+              " when all are complete, join them: the same command without --shard, with"
+              " --merge-shards DIR0,DIR1,... and a new --out", file=sys.stderr)
+    elif not logs:
         print("warning: no selected bridges; no dataset written", file=sys.stderr)
     elif complete:
-        log_to_dataset.main(log_to_dataset.Args(inputs=logs, out=str(out / "steergen.rsd.zst"), source="steergen"))
+        log_to_dataset.main(log_to_dataset.Args(inputs=logs, out=str(out / "steergen.rsd.zst"), source="steergen",
+                                                images=bool(args.cameras)))
     else:
         print("steergen: incomplete (--limit); re-run to finish and write the dataset", file=sys.stderr)
     return 0
