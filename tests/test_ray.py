@@ -37,7 +37,7 @@ def unsharded(tmp_path_factory):
 
     def summary() -> bytes:
         if "err" not in state:
-            state["err"] = p.communicate(timeout=300)[1]
+            state["err"] = p.communicate(timeout=600)[1]
         assert p.returncode == 0, state["err"][-2000:]
         return (out / LABEL / "summary.json").read_bytes()
     try:
@@ -88,7 +88,7 @@ def test_a_killed_shard_is_retried_and_the_merge_is_unchanged(unsharded, tmp_pat
 
     def kill_shard_1():   # SIGKILL shard 1's compare_policies.py once it has recorded a rollout
         rollouts = out / "shard-1" / LABEL / "rollouts.jsonl"
-        t_end = time.time() + 200
+        t_end = time.time() + 400
         while time.time() < t_end and p.poll() is None:
             pid = compare_pid(out / "shard-1")
             if pid and rollouts.exists() and rollouts.read_text().strip():
@@ -99,7 +99,7 @@ def test_a_killed_shard_is_retried_and_the_merge_is_unchanged(unsharded, tmp_pat
     watcher = threading.Thread(target=kill_shard_1, daemon=True)
     watcher.start()
     try:
-        stdout, err = p.communicate(timeout=300)
+        stdout, err = p.communicate(timeout=600)   # generous: a loaded machine starts torch slowly
     finally:
         if p.poll() is None:
             p.kill()

@@ -74,7 +74,7 @@ class Args:
             cli.in_range("--private-port", self.private_port, 1024, 65535)
 
 
-def wait_policy(proc: subprocess.Popen, log: Path, timeout_s: float = 60.0) -> None:
+def wait_policy(proc: subprocess.Popen, log: Path, timeout_s: float = 180.0) -> None:
     """Until the policy process says it is serving (or dies)."""
     t_end = time.time() + timeout_s
     while time.time() < t_end:
