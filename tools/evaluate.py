@@ -172,7 +172,7 @@ def record_name(key: tuple) -> str:
 
 def protocol(args) -> str:
     """quick, single_task, full (the default grid) or custom (--cells, or other grid settings)."""
-    if args.cells or getattr(args, "switch_mode", "drop") != "drop":   # finish: not the paper's switch
+    if args.cells or args.switch_mode != "drop":   # finish: not the paper's switch
         return "custom"
     if args.single_task:
         return "single_task"
@@ -699,7 +699,8 @@ def main(args: Args) -> int:
     else:
         keys, ks = grid(args, len(ev.tasks))
     config = result_config(args, ks, cells_sha)
-    resume_config(out, {**config, **{k: getattr(args, k) for k in DEPLOYMENT}})
+    deployment = {k: getattr(args, k) for k in DEPLOYMENT}
+    resume_config(out, {**config, **deployment})
     if args.shard:
         write_shard(out, args.shard, keys, ev)
         keys = shards.take(keys, args.shard)
@@ -715,7 +716,7 @@ def main(args: Args) -> int:
              "ignored_heartbeats": ev.ignored_infos, "ignored_events": ev.ignored_events,
              "decode_errors": ev.bus.decode_errors, "handler_errors": ev.bus.handler_errors,
              "sim_builds": ev.provenance()["sims"], "sims_heard": sorted(ev.heard),
-             "deployment": {k: getattr(args, k) for k in DEPLOYMENT}}
+             "deployment": deployment}
     lcmlog.write_atomic(str(out / "run_stats.json"), json.dumps(stats, indent=1).encode())
     steer_scores.plots(summary, str(out))
     print(steer_scores.markdown(summary))

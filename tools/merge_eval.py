@@ -85,10 +85,9 @@ def check_same_run(parts: list[dict]) -> None:
     """UserError unless parts are the N shards of one run, each once."""
     a = parts[0]
     for p in parts[1:]:
-        for what, key in (("result settings", "result"),):
-            if p[key] != a[key]:
-                raise UserError(f"{p['dir']} and {a['dir']} are not shards of one run ({what} differ: "
-                                f"{first_difference(p[key], a[key])})")
+        if p["result"] != a["result"]:
+            raise UserError(f"{p['dir']} and {a['dir']} are not shards of one run (result settings differ: "
+                            f"{first_difference(p['result'], a['result'])})")
         for f in ("count", "grid_keys", "grid_sha256", "tasks", "task_instructions"):
             if p["shard"].get(f) != a["shard"].get(f):
                 raise UserError(f"{p['dir']} and {a['dir']} are not shards of one run (shard.json {f} differs)")
