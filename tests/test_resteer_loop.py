@@ -31,12 +31,17 @@ def test_srbc_recipe_and_seed_flags_build_the_srbc_args(tmp_path):
     sa = srbc_of(srbc_init="base", srbc_prefix="drop")      # collection stays with the SteerGen policy
     assert (sa.init, sa.collect_checkpoint, sa.prefix) == (str(out / "base" / "policy"),
                                                            str(out / "ft_steergen" / "policy"), "drop")
+    assert (sa.order, sa.give_up) == ("config", 0)           # smoke's capped collection as published
+    q = resteer_loop.srbc_args(resteer_loop.resolve(resteer_loop.Args(preset="quick", out=str(out))), out, "sim")
+    assert (q.order, q.give_up) == ("repeat", 0)             # a capped batch spread over every configuration
+    sa = srbc_of(srbc_order="repeat", srbc_give_up=4)
+    assert (sa.order, sa.give_up) == ("repeat", 4)
     c = resteer_loop.resolve(resteer_loop.Args(preset="smoke", srbc_rounds=2))
     assert resteer_loop.srbc_round(c, out) == out / "srbc" / "round-01" and srbc_of(srbc_rounds=2).rounds == 2
     resteer_loop.Args(preset="smoke", out=str(out), seed=2, srbc_mix="share", srbc_weights="1:1:2").check()
     for bad in [dict(srbc_weights="1:2"), dict(srbc_weights="1:-3:15"), dict(srbc_weights="0:0:0"),
                 dict(srbc_weights="a:b:c"), dict(srbc_mix="x"), dict(srbc_init="x"), dict(srbc_prefix="x"),
-                dict(srbc_rounds=0), dict(seed=-2)]:
+                dict(srbc_rounds=0), dict(seed=-2), dict(srbc_order="x"), dict(srbc_give_up=-2)]:
         with pytest.raises(UserError):
             resteer_loop.Args(preset="smoke", out=str(out), **bad).check()
         with pytest.raises(UserError):              # main refuses them before anything runs

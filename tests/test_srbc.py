@@ -134,6 +134,34 @@ def test_five_successes_fifty_attempts_rule():
                                                                (2, 3, 5, 2)]
 
 
+def test_capped_budget_spreads_over_configurations_in_repeat_order():
+    kw = dict(successes=5, attempts=50, batch=10)
+    configs = [(i, i + 1, 20) for i in range(10)]
+    t = {(*c, r): r % 3 == 0 for c in configs for r in range(100)}
+    _, planned, _ = run_schedule(configs, t, max_rollouts=45, **kw)          # config order: the last 5 get nothing
+    assert sorted({k[0] for k in planned}) == [0, 1, 2, 3, 4]
+    _, planned, _ = run_schedule(configs, t, max_rollouts=45, order="repeat", **kw)
+    n = [sum(k[:3] == c for k in planned) for c in configs]
+    assert len(planned) == 45 and n == [5] * 5 + [4] * 5, n                 # every configuration, repeats 0..3(4)
+    assert all(sorted(k[3] for k in planned if k[:3] == c) == list(range(m)) for c, m in zip(configs, n))
+    done, p1, _ = run_schedule(configs, t, **kw)                             # uncapped: order does not matter
+    done2, p2, _ = run_schedule(configs, t, order="repeat", **kw)
+    assert sorted(p1) == sorted(p2) and srbc_plan.kept(configs, p1, done, 5) == srbc_plan.kept(configs, p2, done2, 5)
+
+
+def test_give_up_drops_configurations_without_a_success():
+    t = {(0, 1, 5, r): r == 14 for r in range(100)}        # first success in batch 1
+    t.update({(1, 2, 5, r): False for r in range(100)})    # never
+    t.update({(2, 3, 5, r): r == 3 for r in range(100)})   # one success in batch 0
+    cfg = [(0, 1, 5), (1, 2, 5), (2, 3, 5)]
+    _, planned, _ = run_schedule(cfg, t, successes=5, attempts=50, batch=10, give_up=10)
+    n = {c: sum(k[:3] == c for k in planned) for c in cfg}
+    assert n == {(0, 1, 5): 10, (1, 2, 5): 10, (2, 3, 5): 50}, n
+    _, planned, _ = run_schedule(cfg, t, successes=5, attempts=50, batch=10, give_up=20)
+    n = {c: sum(k[:3] == c for k in planned) for c in cfg}
+    assert n == {(0, 1, 5): 50, (1, 2, 5): 20, (2, 3, 5): 50}, n
+
+
 def test_kept_set_does_not_depend_on_scheduling():
     configs, table = outcome_table(30)
     kw = dict(successes=5, attempts=50, batch=10)
@@ -294,3 +322,21 @@ def test_tiny_end_to_end_rounds_resume_identically(tmp_path, capsys):
     assert [d["weight"] for d in cfg["info"]["datasets"]] == [1.0, 15.0]
     with pytest.raises(UserError, match="another configuration"):
         srbc.main(srbc.Args(**{**args.__dict__, "total": 3}))
+
+
+def test_an_indexed_evaluation_directory_selects_like_the_plain_one(tmp_path):
+    import zstandard
+    recs = [{"source": i, "target": j, "k": k, "repeat": 0, "success": (i + j + k) % 3 == 0}
+            for i in range(3) for j in range(3) for k in (0, 20, 40)]
+    data = b"".join(json.dumps(r).encode() + b"\n" for r in recs)
+    summary = json.dumps({"task_instructions": ["a", "b", "c"]})
+    plain, packed = tmp_path / "plain", tmp_path / "packed"
+    for d in (plain, packed):
+        d.mkdir()
+        (d / "summary.json").write_text(summary)
+    (plain / "rollouts.jsonl").write_bytes(data)
+    (packed / "rollouts.jsonl.zst").write_bytes(zstandard.ZstdCompressor().compress(data))
+    assert srbc.load_eval(str(packed)) == srbc.load_eval(str(plain))    # records, tasks and the plain file's digest
+    (packed / "rollouts.jsonl.zst").write_bytes(b"\x28\xb5\x2f\xfd garbage")
+    with pytest.raises(UserError, match="not an evaluation directory"):
+        srbc.load_eval(str(packed))

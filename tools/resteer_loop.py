@@ -70,14 +70,14 @@ QUICK = dict(tasks="all", per_task=10, hidden=256, layers=3, batch=256, base_ste
              cmi_low_fraction=0.5, sg_stride=10, sg_demo_pairs=1, sg_random=0, srbc_band="0.2:0.9", srbc_attempts=50,
              srbc_batch=10, srbc_max_rollouts=300, srbc_total=2000, srbc_policy="serve", snippet_frames=5,
              side_repeats=1, extra_demos="", seed=0, srbc_mix="frame", srbc_weights="1:3:15", srbc_init="steergen",
-             srbc_prefix="keep", srbc_rounds=1)
+             srbc_prefix="keep", srbc_rounds=1, srbc_order="repeat", srbc_give_up=0)
 PRESETS = {
     "smoke": dict(QUICK, tasks="open_middle_drawer,turn_on_stove", per_task=4, hidden=64, layers=2, batch=64,
                   base_steps=1500, ft_steps=300, srbc_steps=300, eval_quick=0, eval_sources="0,9", eval_targets="0,9",
                   eval_steps="0:20:10", eval_repeats=2, step_limit=150, cmi_steps="0:50:25", cmi_samples=8,
                   cmi_low_fraction=1.0, sg_stride=25, sg_demo_pairs=2, srbc_band="0:1", srbc_attempts=8,
                   srbc_batch=4, srbc_max_rollouts=32, srbc_total=20, srbc_policy="expert", side_repeats=1,
-                  extra_demos="turn_on_stove:2:500:1"),
+                  extra_demos="turn_on_stove:2:500:1", srbc_order="config"),
     "quick": QUICK,
     # the bundled base's demos and steps; base and SRBC on the full protocol (20,000 rollouts each), the
     # side checkpoints (SteerGen, CAST-style, random subset) on the full grid with 2 repeats: <= 4 h here
@@ -92,7 +92,7 @@ ROWS = {"base": "base", "steergen": "+SteerGen", "srbc": "+SteerGen+SRBC", "cast
         "steergen_random": "+SteerGen (random subset)"}
 FULL_REPEAT_LABELS = ("base", "srbc")   # evaluated with --eval-repeats; the side checkpoints with --side-repeats
 CHOICES = dict(srbc_policy=("serve", "expert"), srbc_mix=("frame", "share"), srbc_init=("steergen", "base"),
-               srbc_prefix=("keep", "drop"))
+               srbc_prefix=("keep", "drop"), srbc_order=("repeat", "config"))
 
 
 @dataclass
@@ -130,6 +130,8 @@ class Args:
     srbc_attempts: int = -1        # SRBC: rollouts per configuration at most
     srbc_batch: int = -1           # SRBC: repeats per batch
     srbc_max_rollouts: int = -1    # SRBC: rollouts at most
+    srbc_order: str = ""           # SRBC: a capped batch spread repeat by repeat (repeat) or configuration by configuration (config)
+    srbc_give_up: int = -1         # SRBC: no more rollouts for a configuration with 0 successes in this many (0 = never)
     srbc_total: int = -1           # SRBC: episodes in the SRBC set
     srbc_policy: str = ""          # SRBC collection: serve (the SteerGen policy's own rollouts) or expert (smoke only)
     snippet_frames: int = -1       # CAST-style: frames kept of each bridge (its first action snippet)
@@ -208,6 +210,7 @@ def resolve(args: Args) -> dict:
         cli.choice("--" + k.replace("_", "-"), cfg[k], options)
     srbc_weights(cfg["srbc_weights"])
     cli.positive("--srbc-rounds", cfg["srbc_rounds"])       # srbc seed + round: tools/seeds.py
+    cli.nonneg("--srbc-give-up", cfg["srbc_give_up"])
     cli.in_range("--seed", cfg["seed"], 0, seeds.MAX_ROLLOUT_SEED - cfg["srbc_rounds"])
     return cfg
 
@@ -238,7 +241,8 @@ def srbc_args(c: dict, out: Path, sim_id: str) -> srbc.Args:
                      train_data=f"{out / 'demos.rsd.zst'}:{d:g},{out / 'steergen' / 'steergen.rsd.zst'}:{b:g}",
                      srbc_weight=s, train_mix=c["srbc_mix"], prefix=c["srbc_prefix"], rounds=c["srbc_rounds"],
                      seed=c["seed"] + 1, attempts=c["srbc_attempts"], batch=c["srbc_batch"],
-                     max_rollouts=c["srbc_max_rollouts"], total=c["srbc_total"], train_steps=c["srbc_steps"],
+                     max_rollouts=c["srbc_max_rollouts"], order=c["srbc_order"], give_up=c["srbc_give_up"],
+                     total=c["srbc_total"], train_steps=c["srbc_steps"],
                      train_lr=c["ft_lr"], train_warmup=min(200, c["srbc_steps"] // 5), train_batch=c["batch"],
                      step_limit=c["step_limit"], sims=sim_id, discover_s=1.0,
                      policy=EXPERT if c["srbc_policy"] == "expert" else "serve")

@@ -7,13 +7,16 @@
 
 1. Select switch configurations (source i, target j, switch step k >= --min-k): pool "eval" =
    cells of an evaluation (tools/evaluate.py) with success rate in --band (inclusive) and j != i
-   (--group cell: per (i, j, k); pair: per (i, j) over its k, then every evaluated k); pool "cmi" =
+   (--group cell: per (i, j, k); pair: per (i, j) over its k, then every evaluated k; an indexed
+   result's directory, with rollouts.jsonl.zst, works as it is); pool "cmi" =
    the (i, j, k) of low-CMI tuples (tools/cmi.py low_cmi.json, or cmi_states.jsonl re-selected
    with --cmi-fraction). -> <out>/selection.json.
 2. Collect rollouts of the current policy through the sims on the bus (tools/evaluate.py with
    --record): repeats in batches of --batch (0-9 for every configuration, then 10-19 for those
-   with < --successes successes, ...) up to --attempts; keep each configuration's successes with
-   the smallest repeat indices. The kept set is a pure function of the per-key outcomes, which
+   with < --successes successes, ...) up to --attempts (--give-up N: none after N rollouts without
+   a success); --max-rollouts caps a round, spread repeat by repeat over the configurations
+   (--order config: configuration by configuration, as before); keep each configuration's
+   successes with the smallest repeat indices. The kept set is a pure function of the per-key outcomes, which
    are deterministic (layout seed from the key and seed + round in the srbc namespace of
    tools/seeds.py, disjoint from every evaluation's; policy noise per state).
 3. Label: a kept episode's frames carry their observation's instruction, i.e. [0, k) the source
@@ -48,6 +51,7 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
+import zstandard
 
 import cli
 import cmi
@@ -66,6 +70,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 FORMAT_VERSION = 1
 RUNTIME = ("lcm_url", "sims", "discover_s", "stop_after", "rounds")   # do not change any result
+LATER_DEFAULTS = {"cameras": "", "order": "config", "give_up": 0}     # options added later: left out at these values
 POOLS = ("eval", "cmi")
 
 
@@ -83,6 +88,8 @@ class Args:
     attempts: int = 50             # rollouts per configuration at most
     batch: int = 10                # repeat indices per batch
     max_rollouts: int = 0          # rollouts per round at most, spent batch by batch (0 = no cap)
+    order: str = "repeat"          # a capped batch: repeat (spread over every configuration) | config (the last ones get none)
+    give_up: int = 0               # no more rollouts for a configuration with 0 successes in this many (0 = never)
     max_episodes: int = 0          # kept episodes per round at most, round-robin over configurations (0 = no cap)
     mix: str = "random"            # random | stratified | balanced
     strata: str = "pair"           # strata of stratified/balanced: pair (source, target), config (+ k), target
@@ -124,8 +131,8 @@ class Args:
             raise UserError("--policy bus serves one fixed policy: use serve (or a command) for --rounds > 1")
         if not (self.eval or self.cmi):
             raise UserError("give --eval DIR and/or --cmi FILE")
-        for f in ("rollouts.jsonl", "summary.json") if self.eval else ():
-            cli.in_file("--eval", str(Path(self.eval) / f))
+        for f in (eval_rollouts(Path(self.eval)), Path(self.eval) / "summary.json") if self.eval else ():
+            cli.in_file("--eval", str(f))
         if self.cmi:
             cli.in_path("--cmi", self.cmi)
         parse_band(self.band)
@@ -138,6 +145,8 @@ class Args:
         cli.in_range("--attempts", self.attempts, 1, 100)   # repeat indices < 100 (the layout seed)
         cli.in_range("--batch", self.batch, 1, 100)
         cli.nonneg("--max-rollouts", self.max_rollouts)
+        cli.choice("--order", self.order, ("repeat", "config"))
+        cli.nonneg("--give-up", self.give_up)
         cli.nonneg("--max-episodes", self.max_episodes)
         cli.choice("--mix", self.mix, ("random", "stratified", "balanced"))
         cli.choice("--strata", self.strata, ("pair", "target", "config"))
@@ -197,9 +206,9 @@ def sha256(path) -> str:
 
 
 # ---------------------------------------------------------------------------- 1. selection
-def read_jsonl(path: Path) -> list[dict]:
+def read_jsonl(path: Path, data: bytes | None = None) -> list[dict]:
     recs = []
-    for n, line in enumerate(path.read_bytes().splitlines()):
+    for n, line in enumerate((path.read_bytes() if data is None else data).splitlines()):
         try:
             recs.append(json.loads(line))
         except ValueError:
@@ -207,12 +216,22 @@ def read_jsonl(path: Path) -> list[dict]:
     return recs
 
 
+def eval_rollouts(d: Path) -> Path:
+    """rollouts.jsonl, or the results index's rollouts.jsonl.zst."""
+    return d / "rollouts.jsonl" if (d / "rollouts.jsonl").exists() or not (d / "rollouts.jsonl.zst").exists() \
+        else d / "rollouts.jsonl.zst"
+
+
 def load_eval(path: str) -> tuple[list[dict], list[str], str]:
     d = Path(path)
     try:
         tasks = json.loads((d / "summary.json").read_text())["task_instructions"]
-        return read_jsonl(d / "rollouts.jsonl"), tasks, sha256(d / "rollouts.jsonl")
-    except (OSError, ValueError, KeyError) as e:
+        f = eval_rollouts(d)
+        data = f.read_bytes()
+        if f.suffix == ".zst":    # the digest is the plain file's either way
+            data = zstandard.ZstdDecompressor().stream_reader(data).read()
+        return read_jsonl(f, data), tasks, hashlib.sha256(data).hexdigest()
+    except (OSError, ValueError, KeyError, zstandard.ZstdError) as e:
         raise UserError(f"--eval {path}: not an evaluation directory ({e})") from None
 
 
@@ -312,7 +331,7 @@ def collect(args: Args, sel: dict, rdir: Path, rnd: int, checkpoint: str) -> dic
                        record=str(cdir / "logs"), record_success_only=True, give_up_s=300)   # our policy process
     configs = [(c["source"], c["target"], c["k"]) for c in sel["configs"]]
     planner = lambda d: plan.schedule(configs, d, args.successes, args.attempts, args.batch,  # noqa: E731
-                              args.max_rollouts, args.max_episodes)
+                              args.max_rollouts, args.max_episodes, args.order, args.give_up)
 
     def outcomes() -> dict:   # a success whose log is missing counts as not run
         recs = evaluate.read_records(cdir / "rollouts.jsonl") if (cdir / "rollouts.jsonl").exists() else {}
@@ -406,8 +425,8 @@ def main(args: Args) -> dict:
     ratio = parse_ratio(args.ratio)
     out = Path(args.out)
     sel = select(args)
-    config = {**{k: v for k, v in asdict(args).items() if k not in RUNTIME and (k != "cameras" or v)},  # runs from
-              **sel["inputs"],                                               # before --cameras resume
+    config = {**{k: v for k, v in asdict(args).items() if k not in RUNTIME and v != LATER_DEFAULTS.get(k, ())},
+              **sel["inputs"],                # runs from before these options resume with their old behaviour
               "format_version": FORMAT_VERSION}
     cfg_path = out / "config.json"
     if cfg_path.exists() and json.loads(cfg_path.read_text()) != json.loads(json.dumps(config)):

@@ -47,30 +47,33 @@ def select_cmi(tuples: list[dict], min_k: int) -> dict:
 
 # ---------------------------------------------------------------------------- collection schedule
 def schedule(configs: list[tuple], done: dict, successes: int, attempts: int, batch: int,
-             max_rollouts: int = 0, max_episodes: int = 0) -> tuple[list[tuple], list[tuple]]:
+             max_rollouts: int = 0, max_episodes: int = 0, order: str = "config",
+             give_up: int = 0) -> tuple[list[tuple], list[tuple]]:
     """(keys to run now, keys planned so far). Batch b holds repeats [b*batch, (b+1)*batch) of
-    every configuration with fewer than `successes` successes in batches < b; it is planned only
-    once batches < b are all done, so the plan depends on the outcomes (done: key -> success),
-    never on the order they arrived in. Finished when the first list is empty."""
+    every configuration with fewer than `successes` successes in batches < b (and, with give_up,
+    at least one success once it has had give_up rollouts); it is planned only once batches < b
+    are all done, so the plan depends on the outcomes (done: key -> success), never on the order
+    they arrived in. Under max_rollouts a batch is listed configuration by configuration
+    (order "config": the cap cuts the last configurations off) or repeat by repeat ("repeat": the
+    cap spreads over all of them). Finished when the first list is empty."""
     planned, spent = [], 0
-    wins = {c: 0 for c in configs}
+    wins, tried = {c: 0 for c in configs}, {c: 0 for c in configs}
     for b in range(math.ceil(attempts / batch)):
         lo, hi = b * batch, min((b + 1) * batch, attempts)
         if max_episodes and sum(min(w, successes) for w in wins.values()) >= max_episodes:
             break
-        keys = []
-        for c in configs:
-            for r in range(lo, hi) if wins[c] < successes else ():
-                if max_rollouts and spent >= max_rollouts:
-                    break
-                keys.append((*c, r))
-                spent += 1
+        live = [c for c in configs if wins[c] < successes and not (give_up and tried[c] >= give_up and not wins[c])]
+        pairs = ([(c, r) for c in live for r in range(lo, hi)] if order == "config" else
+                 [(c, r) for r in range(lo, hi) for c in live])
+        keys = [(*c, r) for c, r in (pairs[:max(0, max_rollouts - spent)] if max_rollouts else pairs)]
+        spent += len(keys)
         missing = [k for k in keys if k not in done]
         planned += keys
         if missing or not keys:
             return missing, planned
         for k in keys:
             wins[k[:3]] += bool(done[k])
+            tried[k[:3]] += 1
     return [], planned
 
 
