@@ -337,6 +337,8 @@ def test_an_indexed_evaluation_directory_selects_like_the_plain_one(tmp_path):
     (plain / "rollouts.jsonl").write_bytes(data)
     (packed / "rollouts.jsonl.zst").write_bytes(zstandard.ZstdCompressor().compress(data))
     assert srbc.load_eval(str(packed)) == srbc.load_eval(str(plain))    # records, tasks and the plain file's digest
-    (packed / "rollouts.jsonl.zst").write_bytes(b"\x28\xb5\x2f\xfd garbage")
-    with pytest.raises(UserError, match="not an evaluation directory"):
-        srbc.load_eval(str(packed))
+    packed_bytes = (packed / "rollouts.jsonl.zst").read_bytes()
+    for bad in (b"\x28\xb5\x2f\xfd garbage", packed_bytes[:len(packed_bytes) // 2]):   # garbage, cut off
+        (packed / "rollouts.jsonl.zst").write_bytes(bad)
+        with pytest.raises(UserError, match="not an evaluation directory"):
+            srbc.load_eval(str(packed))

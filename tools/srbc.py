@@ -228,8 +228,8 @@ def load_eval(path: str) -> tuple[list[dict], list[str], str]:
         tasks = json.loads((d / "summary.json").read_text())["task_instructions"]
         f = eval_rollouts(d)
         data = f.read_bytes()
-        if f.suffix == ".zst":    # the digest is the plain file's either way
-            data = zstandard.ZstdDecompressor().stream_reader(data).read()
+        if f.suffix == ".zst":    # as results_index writes it; a cut-off file raises; the digest is the plain file's
+            data = zstandard.ZstdDecompressor().decompress(data, max_output_size=1 << 31)
         return read_jsonl(f, data), tasks, hashlib.sha256(data).hexdigest()
     except (OSError, ValueError, KeyError, zstandard.ZstdError) as e:
         raise UserError(f"--eval {path}: not an evaluation directory ({e})") from None
