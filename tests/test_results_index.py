@@ -45,12 +45,12 @@ def test_every_result_number_in_the_readme_and_results_page_is_indexed():
     for e in index["results"]:
         numbers_of(e, known)
         numbers_of(json.loads((ROOT / e["summary"]).read_text()), known)
+    rates = {e["summary"]: steer_scores.cell_rates(json.loads((ROOT / e["summary"]).read_text()), str(ROOT / e["summary"]))
+             for e in index["results"] if e["steerability"] is not None}   # each read once
     for a in index["results"]:      # paired differences (and their SE) between results of one protocol
         for b in index["results"]:
             if a["protocol"] == b["protocol"] and a["steerability"] is not None and b["steerability"] is not None:
-                ra, rb = (steer_scores.cell_rates(json.loads((ROOT / e["summary"]).read_text()), str(ROOT / e["summary"]))
-                          for e in (a, b))
-                d, se, _ = steer_scores.paired(ra, rb, lambda key: key[0] != key[1])
+                d, se, _ = steer_scores.paired(rates[a["summary"]], rates[b["summary"]], lambda key: key[0] != key[1])
                 known |= {f"{abs(d):.3f}", f"{abs(d):.2f}", f"{se:.3f}"}
     known |= set(NUMBER.findall(results_index.table(index)))   # the over-seeds table: computed from the index
     for doc in (ROOT / "README.md", ROOT / "docs" / "results.md"):
