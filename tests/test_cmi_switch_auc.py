@@ -107,3 +107,16 @@ def test_logs_of_another_evaluation_are_refused(tmp_path):
     (logs / evaluate.record_name((0, 3, 5, 0))).unlink()
     with pytest.raises(UserError, match="none of the 1 switch rollouts has a recorded log"):
         sa.main(args)
+
+
+def test_logs_of_successes_only_are_refused(tmp_path):
+    recs = [_record(0, 3, 5, True, 40), _record(1, 4, 10, False, 41)]
+    d = _eval_dir(tmp_path, recs)
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    _log(logs, recs[0], 0)   # as evaluate.py --record-success-only leaves them
+    args = sa.Args(eval=str(d), logs=str(logs), checkpoint=str(ROOT / "ckpt/base/policy"), samples=4, boot=0,
+                   out=str(tmp_path / "out"))
+    with pytest.raises(UserError, match="only successful switches have logs"):
+        sa.main(args)
+    assert not (tmp_path / "out/switch_auc.json").exists()

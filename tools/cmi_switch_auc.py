@@ -174,6 +174,9 @@ def main(args: Args) -> int:
     prog.done()
     if not rows:
         raise UserError(f"--logs {args.logs}: none of the {len(switches)} switch rollouts has a recorded log")
+    if all(r["success"] for r in rows) and len(rows) < len(switches):
+        raise UserError(f"--logs {args.logs}: only successful switches have logs (recorded with --record-success-only?); "
+                        "an AUC needs the failed ones too")
     if missing:
         print(f"warning: {missing} of {len(switches)} switch rollouts have no log (or no observation at k)",
               file=sys.stderr)
