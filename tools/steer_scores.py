@@ -294,20 +294,28 @@ def oracle_of(checkpoint: str, _seen: set | None = None) -> str:
     return ""
 
 
+_META_CACHE: dict = {}   # (resolved path, size, mtime) -> meta: a dataset is decompressed once per process
+
+
 def _dataset_meta(path: str) -> dict | None:
     """meta.json of a dataset file if it is here (relative paths: to the cwd, then the repository)."""
     import zipfile
     from pathlib import Path
     for f in (Path(path), Path(__file__).resolve().parents[1] / path):
         if f.is_file():
-            try:
-                import dataset
-                import zstandard
-                data = zstandard.ZstdDecompressor().stream_reader(open(f, "rb")).read()
-                with zipfile.ZipFile(__import__("io").BytesIO(data)) as zf:
-                    return json.loads(zf.read(dataset.META))
-            except Exception:   # noqa: BLE001 - an unreadable set says nothing
-                return None
+            st = f.stat()
+            key = (str(f.resolve()), st.st_size, st.st_mtime_ns)
+            if key not in _META_CACHE:
+                try:
+                    import dataset
+                    import zstandard
+                    with open(f, "rb") as fh:
+                        data = zstandard.ZstdDecompressor().stream_reader(fh).read()
+                    with zipfile.ZipFile(__import__("io").BytesIO(data)) as zf:
+                        _META_CACHE[key] = json.loads(zf.read(dataset.META))
+                except Exception:   # noqa: BLE001 - an unreadable set says nothing
+                    _META_CACHE[key] = None
+            return _META_CACHE[key]
     return None
 
 
