@@ -200,13 +200,18 @@ class States:
             self.info = list(i.task_instructions)
 
 
-def score(o, instructions, sampler, args: Args) -> dict:
+def sample_and_estimate(o, instructions, sampler, args: Args) -> tuple:
+    """(chunks, estimate, state seed, sampling s, estimating s) at one observation."""
     seed = state_seed(args.seed, o)
     t0 = time.perf_counter()
     chunks = sampler(o, instructions, seed)
     t1 = time.perf_counter()
     est = ce.estimate(ce.reduce(chunks, args.feature), args.estimator)
-    t2 = time.perf_counter()
+    return chunks, est, seed, t1 - t0, time.perf_counter() - t1
+
+
+def score(o, instructions, sampler, args: Args) -> dict:
+    _, est, seed, ts, te = sample_and_estimate(o, instructions, sampler, args)
     rec = {"sim_id": o.sim_id, "env_id": o.env_id, "episode_id": o.episode_id,
            "layout_seed": o.layout_seed, "source": o.task_index, "source_instruction": o.instruction,
            "step": o.step, "seed": seed}
@@ -215,7 +220,7 @@ def score(o, instructions, sampler, args: Args) -> dict:
     rec["cmi_normalized_entropy"] = est.get("cmi_normalized_entropy")   # I / H(A|s); None if H <= 0
     rec["cmi_over_H_pooled"] = est.get("cmi_over_H_pooled")
     rec["bandwidth"] = est.get("bandwidth")
-    return rec, t1 - t0, t2 - t1
+    return rec, ts, te
 
 
 def collect(args: Args, states: States, bus: Bus | None):

@@ -69,9 +69,7 @@ class Args:
         cli.in_range("--samples", self.samples, 2, 4096)
         cli.choice("--feature", self.feature, ce.FEATURES)
         cli.choice("--estimator", self.estimator, ce.ESTIMATORS)
-        cli.nonneg("--noise-scale", self.noise_scale)
-        if not math.isfinite(self.noise_scale):
-            raise UserError(f"--noise-scale must be finite, got {self.noise_scale}")
+        cmi.check_noise_scale(cmi.Args(noise_scale=self.noise_scale))   # in-process: any finite scale >= 0
         cli.nonneg("--seed", self.seed)
         cli.in_range("--boot", self.boot, 0, 100000)
         cli.in_range("--threads", self.threads, 1, 256)
@@ -158,8 +156,7 @@ def main(args: Args) -> int:
         if o.layout_seed != r["seed"]:
             raise UserError(f"{evaluate.record_name(key)}: layout seed {o.layout_seed}, the evaluation has "
                             f"{r['seed']} (logs of another evaluation?)")
-        chunks = sampler(o, tasks, cmi.state_seed(args.seed, o))   # as cmi.score draws them
-        s = ce.estimate(ce.reduce(chunks, args.feature), args.estimator)
+        chunks, s, _, _, _ = cmi.sample_and_estimate(o, tasks, sampler, cargs)   # as cmi.score does
         ends = ce.reduce(chunks, "endpoint").mean(axis=1)            # (L, 3) mean chunk end-points
         per = s["cmi_per_instruction"]
         saturated += sum(abs(v - log_l) < 1e-9 for v in per)
