@@ -342,3 +342,24 @@ def test_an_indexed_evaluation_directory_selects_like_the_plain_one(tmp_path):
         (packed / "rollouts.jsonl.zst").write_bytes(bad)
         with pytest.raises(UserError, match="not an evaluation directory"):
             srbc.load_eval(str(packed))
+
+
+def test_collect_noise_reaches_the_served_policy_and_the_configuration(tmp_path, monkeypatch):
+    ck = str(ROOT / "ckpt" / "base" / "policy")
+    started = []
+    monkeypatch.setattr(srbc.subprocess, "Popen", lambda cmd, **kw: started.append(cmd) or "proc")
+    monkeypatch.setattr(srbc.compare_policies, "wait_policy", lambda proc, log, timeout: None)
+    for noise in (0.5, 1.0):
+        srbc.start_policy(srbc.Args(init=ck, collect_noise=noise), ck, tmp_path / "policy.log")
+        assert started[-1][started[-1].index("--noise-scale") + 1] == repr(noise)
+    base = dict(init=ck, eval=str(eval_dir(tmp_path / "ev", [rec(0, 9, 5, 0, True)])))
+    for policy in ("bus", "{python} tools/serve_policy.py --checkpoint {checkpoint}"):
+        with pytest.raises(UserError, match="--collect-noise"):
+            srbc.Args(**base, policy=policy, collect_noise=1.0).check()
+    with pytest.raises(UserError, match="--collect-noise"):
+        srbc.Args(**base, collect_noise=-1.0).check()
+    # the evaluated 0.5 stays out of config.json (earlier runs resume unchanged); any other value is in it
+    for noise, written in ((0.5, False), (1.0, True)):
+        out = tmp_path / f"srbc{noise}"
+        srbc.main(srbc.Args(**base, out=str(out), collect_noise=noise, band="0:1", stop_after="select"))
+        assert ("collect_noise" in json.loads((out / "config.json").read_text())) == written

@@ -18,7 +18,8 @@
    (--order config: configuration by configuration, as before); keep each configuration's
    successes with the smallest repeat indices. The kept set is a pure function of the per-key outcomes, which
    are deterministic (layout seed from the key and seed + round in the srbc namespace of
-   tools/seeds.py, disjoint from every evaluation's; policy noise per state).
+   tools/seeds.py, disjoint from every evaluation's; policy noise per state). --collect-noise above
+   the evaluated 0.5 explores: the collecting policy samples farther from its mode.
 3. Label: a kept episode's frames carry their observation's instruction, i.e. [0, k) the source
    and [k, T) the target (checked); dataset source tag `srbc`. --prefix drop keeps only [k, T):
    re-learning the policy's own [0, k) at weight 15 round after round amplifies its drift (it
@@ -70,7 +71,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 FORMAT_VERSION = 1
 RUNTIME = ("lcm_url", "sims", "discover_s", "stop_after", "rounds")   # do not change any result
-LATER_DEFAULTS = {"cameras": "", "order": "config", "give_up": 0}     # options added later: left out at these values
+LATER_DEFAULTS = {"cameras": "", "order": "config", "give_up": 0, "collect_noise": 0.5}     # options added later: left out at these values
 POOLS = ("eval", "cmi")
 
 
@@ -99,6 +100,7 @@ class Args:
     accumulate: bool = True        # round r mixes the episodes of rounds 0..r (D <- D u D_succ)
     init: str = ""                 # policy checkpoint fine-tuned in round 0 (the SteerGen policy)
     collect_checkpoint: str = ""   # round 0's collecting policy ("" = --init); later rounds: the previous result
+    collect_noise: float = 0.5     # --policy serve: flow noise scale of the collecting policy (0.5 = as evaluated; higher explores)
     policy: str = "serve"          # serve: start tools/serve_policy.py per round; bus: the one already running (1 round); or a command with {checkpoint} {lcm_url}
     train_data: str = "data/demos.rsd.zst:1,results/steergen/steergen.rsd.zst:3"  # co-training datasets PATH:WEIGHT,...
     srbc_weight: float = 15.0      # co-training weight of the SRBC set (demos : SteerGen : SRBC = 1 : 3 : 15)
@@ -127,6 +129,9 @@ class Args:
         log_to_dataset.parse_cameras("--cameras", self.cameras)
         if not self.policy:
             raise UserError("--policy: serve, bus or a command")
+        cli.in_range("--collect-noise", self.collect_noise, 0.0, 4.0)
+        if self.collect_noise != 0.5 and self.policy != "serve":
+            raise UserError("--collect-noise sets the noise of the policy srbc serves: it needs --policy serve")
         if self.policy == "bus" and self.rounds > 1:
             raise UserError("--policy bus serves one fixed policy: use serve (or a command) for --rounds > 1")
         if not (self.eval or self.cmi):
@@ -297,7 +302,7 @@ def start_policy(args: Args, checkpoint: str, log: Path):
     checkpoint = str(Path(cli.checkpoint("--collect-checkpoint", checkpoint)).resolve())
     if args.policy == "serve":
         cmd = [sys.executable, str(ROOT / "tools" / "serve_policy.py"), "--checkpoint", checkpoint,
-               "--lcm-url", args.lcm_url, "--gather-ms", "10"]
+               "--lcm-url", args.lcm_url, "--gather-ms", "10", "--noise-scale", repr(args.collect_noise)]
     else:
         cmd = shlex.split(args.policy.format(checkpoint=checkpoint, lcm_url=args.lcm_url, python=sys.executable))
     log.parent.mkdir(parents=True, exist_ok=True)
