@@ -195,3 +195,21 @@ def test_results_index_table_over_training_seeds(grid, monkeypatch):
     assert "| B [oracle] | quick | 2 (0, 1) | 0.646 ± 0.104 | reference |" in results_index.table(index)
     index["results"] = index["results"][:3]                            # B with one entry: no group of B
     assert "| B" not in results_index.table(index).split("Over training seeds", 1)[1]
+
+
+def test_a_committed_result_whose_run_directory_is_gone_keeps_its_oracle_tag(tmp_path, capsys):
+    """Results are evaluated from run directories (gitignored); on a fresh clone the committed copy with the
+    same weights (the results index) tells which oracle made the training data."""
+    entry = next(r for r in results_index.load()["results"] if r["label"] == "SRBCspread_w4_s0")
+    s = steer_scores.load_summary(str(ROOT / entry["summary"]))
+    s["provenance"]["policy"]["checkpoint"] = str(tmp_path / "gone" / "policy")
+    assert steer_scores.summary_checkpoint(s) == str(ROOT / entry["checkpoint"])
+    assert steer_scores.oracle_of(steer_scores.summary_checkpoint(s)) == "simulator state" == entry["oracle_reason"]
+    s["provenance"]["policy"]["weights_sha256"] = "0" * 64      # weights nobody committed: nothing to read
+    assert steer_scores.summary_checkpoint(s) == ""
+    d = tmp_path / "gone_run"
+    d.mkdir()
+    s["provenance"]["policy"]["weights_sha256"] = entry["weights_sha256"]
+    (d / "summary.json").write_text(json.dumps(s))
+    seed_report.main(seed_report.Args(groups=(f"X={d}",)))
+    assert "| X [oracle] | 1 |" in capsys.readouterr().out

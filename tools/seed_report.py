@@ -34,7 +34,6 @@ import steer_scores
 from cli import UserError
 
 FORMAT, FORMAT_VERSION = "resteer-seed-report", 1
-ROOT = Path(__file__).resolve().parents[1]
 
 
 @dataclass
@@ -87,9 +86,7 @@ def load_run(path: str) -> Run:
     pol = (s.get("provenance") or {}).get("policy") or {}
     if not pol.get("weights_sha256"):
         raise UserError(f"{path} has no provenance (policy weights sha256): cannot tell which checkpoint it measured")
-    ck = steer_scores.checkpoint_of(s)
-    if ck and not Path(ck).exists() and (ROOT / ck).exists():
-        ck = str(ROOT / ck)   # checkpoints are named relative to the repository
+    ck = steer_scores.summary_checkpoint(s)   # or its committed copy: the oracle is read from its config
     return Run(path, s, steer_scores.cell_rates(s, path) or {}, pol["weights_sha256"], steer_scores.checkpoint_of(s),
                steer_scores.oracle_of(ck) if ck else "")
 

@@ -104,7 +104,7 @@ def plots(summary: dict, out_dir: str, label: str = "") -> list[str]:
                                 for k in steps] for tg in tasks])
     paths = []
 
-    if not label and checkpoint_of(summary) and oracle_of(checkpoint_of(summary)):
+    if not label and summary_checkpoint(summary) and oracle_of(summary_checkpoint(summary)):
         label = "policy [oracle]"   # the summary names its checkpoint (provenance)
     who = f"{label}: " if label else ""
     box = "red box: target = source (j = i, no real switch)"
@@ -333,6 +333,27 @@ def checkpoint_of(summary: dict) -> str:
     return ""
 
 
+def summary_checkpoint(summary: dict) -> str:
+    """The checkpoint a summary measured, as found on this machine: the one it names if that exists (as
+    is or in the repository), else the committed one with the same weights (docs/results/index.json:
+    results evaluated from a run directory name it, the index names its committed copy), else ""."""
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    ck = checkpoint_of(summary)
+    for p in ((Path(ck), root / ck) if ck else ()):
+        if p.exists():
+            return str(p)
+    sha = ((summary.get("provenance") or {}).get("policy") or {}).get("weights_sha256")
+    try:
+        results = json.loads((root / "docs" / "results" / "index.json").read_text()).get("results", [])
+    except (OSError, ValueError):
+        results = []
+    for r in results if sha else ():
+        if r.get("weights_sha256") == sha and r.get("checkpoint") and (root / r["checkpoint"]).exists():
+            return str(root / r["checkpoint"])
+    return ""
+
+
 def oracle_labels(names: list[str], oracles: list[str]) -> tuple[list[str], list[str]]:
     """(labels with " [oracle]" where oracles[i], footnote lines one per distinct reason)."""
     labels = [n + (" [oracle]" if o else "") for n, o in zip(names, oracles)]
@@ -443,7 +464,7 @@ def main(args: Args) -> int:
         s = load_summary(p)
         loaded.append(s)
         rates.append(cell_rates(s, p))
-        ck = ck or checkpoint_of(s)
+        ck = ck or summary_checkpoint(s)
         oracles.append(oracle_of(ck) if ck else "")
     print(compare(loaded, names, rates, oracles))
     if args.plot:
