@@ -33,7 +33,11 @@ def test_srbc_recipe_and_seed_flags_build_the_srbc_args(tmp_path):
                                                            str(out / "ft_steergen" / "policy"), "drop")
     assert (sa.order, sa.give_up) == ("config", 0)           # smoke's capped collection as published
     q = resteer_loop.srbc_args(resteer_loop.resolve(resteer_loop.Args(preset="quick", out=str(out))), out, "sim")
-    assert (q.order, q.give_up) == ("repeat", 0)             # a capped batch spread over every configuration
+    # quick (and full): the best oracle-free recipe measured, a capped batch spread over every configuration
+    assert (q.order, q.give_up, q.band, q.batch, q.attempts) == ("repeat", 4, "0.1:0.9", 4, 20)
+    assert (q.srbc_weight, q.prefix, q.train_data) == (4.0, "drop", f"{demos}:1,{bridges}:3")
+    f = resteer_loop.srbc_args(resteer_loop.resolve(resteer_loop.Args(preset="full", out=str(out))), out, "sim")
+    assert (f.srbc_weight, f.prefix, f.give_up, f.max_rollouts) == (4.0, "drop", 4, 8000)
     sa = srbc_of(srbc_order="repeat", srbc_give_up=4)
     assert (sa.order, sa.give_up) == ("repeat", 4)
     c = resteer_loop.resolve(resteer_loop.Args(preset="smoke", srbc_rounds=2))

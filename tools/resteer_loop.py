@@ -13,9 +13,10 @@ concatenated; the same log scores every checkpoint) · steergen (step-matched br
 0:50:--sg-stride with --follow-target, selected by the base's low-CMI tuples) · ft_steergen
 (--init base, demos:1,steergen:3) · eval/cmi · srbc (tools/srbc.py on eval_steergen, pair band,
 collect = the SteerGen policy (the smoke preset: the scripted expert, --srbc-policy), fine-tuned from
---srbc-init steergen|base on demos : bridges : SRBC = --srbc-weights 1:3:15, per frame or as
+--srbc-init steergen|base on demos : bridges : SRBC = --srbc-weights, per frame or as
 per-dataset shares (--srbc-mix frame|share), --srbc-prefix keep|drop, --srbc-rounds: the last
-round's checkpoint is the row) · eval/cmi · cast (CAST-style: the selected bridges
+round's checkpoint is the row; quick and full: the best oracle-free recipe measured, pair band 0.1:0.9,
+batches of 4 up to 20 attempts, --give-up 4, 1:3:4 per frame, prefix drop; smoke: the paper's 1:3:15, keep) · eval/cmi · cast (CAST-style: the selected bridges
 cut to their first --snippet-frames frames, fine-tuned from base on demos:1,cast:3) · eval/cmi ·
 with --sg-random 1 also a random SteerGen subset of the same size (H3) · results (results.md:
 scores ± SE, single-task success (j = i, k = 0), CMI, curves, figures, stage wall times, Pearson r of CMI vs
@@ -67,17 +68,19 @@ FORMAT_VERSION = 1
 QUICK = dict(tasks="all", per_task=10, hidden=256, layers=3, batch=256, base_steps=3000, ft_steps=1500, ft_lr=1e-4,
              srbc_steps=1500, eval_quick=1, eval_sources="3,4,6", eval_targets="all", eval_steps="0:100:5",
              eval_repeats=1, step_limit=300, states_per_task=2, cmi_steps="0:50:10", cmi_samples=32,
-             cmi_low_fraction=0.5, sg_stride=10, sg_demo_pairs=1, sg_random=0, srbc_band="0.2:0.9", srbc_attempts=50,
-             srbc_batch=10, srbc_max_rollouts=300, srbc_total=2000, srbc_policy="serve", snippet_frames=5,
-             side_repeats=1, extra_demos="", seed=0, srbc_mix="frame", srbc_weights="1:3:15", srbc_init="steergen",
-             srbc_prefix="keep", srbc_rounds=1, srbc_order="repeat", srbc_give_up=0)
+             cmi_low_fraction=0.5, sg_stride=10, sg_demo_pairs=1, sg_random=0, srbc_max_rollouts=300, srbc_total=2000,
+             srbc_policy="serve", snippet_frames=5, side_repeats=1, extra_demos="", seed=0, srbc_mix="frame",
+             srbc_init="steergen", srbc_rounds=1, srbc_order="repeat",
+             # the best oracle-free SRBC recipe measured (docs/results/srbc_budget.md: spread W 4, 3 training seeds)
+             srbc_band="0.1:0.9", srbc_attempts=20, srbc_batch=4, srbc_give_up=4, srbc_weights="1:3:4", srbc_prefix="drop")
 PRESETS = {
     "smoke": dict(QUICK, tasks="open_middle_drawer,turn_on_stove", per_task=4, hidden=64, layers=2, batch=64,
                   base_steps=1500, ft_steps=300, srbc_steps=300, eval_quick=0, eval_sources="0,9", eval_targets="0,9",
                   eval_steps="0:20:10", eval_repeats=2, step_limit=150, cmi_steps="0:50:25", cmi_samples=8,
                   cmi_low_fraction=1.0, sg_stride=25, sg_demo_pairs=2, srbc_band="0:1", srbc_attempts=8,
                   srbc_batch=4, srbc_max_rollouts=32, srbc_total=20, srbc_policy="expert", side_repeats=1,
-                  extra_demos="turn_on_stove:2:500:1", srbc_order="config"),
+                  extra_demos="turn_on_stove:2:500:1", srbc_order="config", srbc_give_up=0, srbc_weights="1:3:15",
+                  srbc_prefix="keep"),   # the paper's weights and labels; the expert never needs a give-up
     "quick": QUICK,
     # the bundled base's demos and steps; base and SRBC on the full protocol (20,000 rollouts each), the
     # side checkpoints (SteerGen, CAST-style, random subset) on the full grid with 2 repeats: <= 4 h here
