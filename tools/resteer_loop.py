@@ -71,7 +71,8 @@ QUICK = dict(tasks="all", per_task=10, hidden=256, layers=3, batch=256, base_ste
              cmi_low_fraction=0.5, sg_stride=10, sg_demo_pairs=1, sg_random=0, srbc_max_rollouts=300, srbc_total=2000,
              srbc_policy="serve", snippet_frames=5, side_repeats=1, extra_demos="", seed=0, srbc_mix="frame",
              srbc_init="steergen", srbc_rounds=1, srbc_order="repeat",
-             # the best oracle-free SRBC recipe measured (docs/results/srbc_budget.md: spread W 4, 3 training seeds)
+             # the best oracle-free SRBC recipe measured against SteerGen (docs/results/srbc_budget.md: spread W 4,
+             # 3 training seeds); not measured to beat SteerGen fine-tuned as long (docs/results/srbc_rounds.md)
              srbc_band="0.1:0.9", srbc_attempts=20, srbc_batch=4, srbc_give_up=4, srbc_weights="1:3:4", srbc_prefix="drop")
 PRESETS = {
     "smoke": dict(QUICK, tasks="open_middle_drawer,turn_on_stove", per_task=4, hidden=64, layers=2, batch=64,
