@@ -16,8 +16,8 @@ collect = the SteerGen policy (the smoke preset: the scripted expert, --srbc-pol
 --srbc-init steergen|base on demos : bridges : SRBC = --srbc-weights, per frame or as
 per-dataset shares (--srbc-mix frame|share), --srbc-prefix keep|drop, --srbc-rounds: the last
 round's checkpoint is the row; quick and full: the best oracle-free recipe measured, pair band 0.1:0.9,
-batches of 4 up to 20 attempts, --give-up 4, 1:3:4 per frame, prefix drop; smoke: the paper's 1:3:15, keep) · eval/cmi · cast (CAST-style: the selected bridges
-cut to their first --snippet-frames frames, fine-tuned from base on demos:1,cast:3) · eval/cmi ·
+batches of 4 up to 20 attempts, --give-up 4, 1:3:4 per frame, prefix drop; smoke: the paper's 1:3:15,
+keep) · eval/cmi · cast (CAST-style: the selected bridges cut to their first --snippet-frames frames, fine-tuned from base on demos:1,cast:3) · eval/cmi ·
 with --sg-random 1 also a random SteerGen subset of the same size (H3) · results (results.md:
 scores ± SE, single-task success (j = i, k = 0), CMI, curves, figures, stage wall times, Pearson r of CMI vs
 steerability with a scatter plot). Base and SRBC are evaluated with --eval-repeats rollouts per
@@ -73,7 +73,8 @@ QUICK = dict(tasks="all", per_task=10, hidden=256, layers=3, batch=256, base_ste
              srbc_init="steergen", srbc_rounds=1, srbc_order="repeat",
              # the best oracle-free SRBC recipe measured against SteerGen (docs/results/srbc_budget.md: spread W 4,
              # 3 training seeds); not measured to beat SteerGen fine-tuned as long (docs/results/srbc_rounds.md)
-             srbc_band="0.1:0.9", srbc_attempts=20, srbc_batch=4, srbc_give_up=4, srbc_weights="1:3:4", srbc_prefix="drop")
+             srbc_band="0.1:0.9", srbc_attempts=20, srbc_batch=4, srbc_give_up=4, srbc_weights="1:3:4",
+             srbc_prefix="drop")
 PRESETS = {
     "smoke": dict(QUICK, tasks="open_middle_drawer,turn_on_stove", per_task=4, hidden=64, layers=2, batch=64,
                   base_steps=1500, ft_steps=300, srbc_steps=300, eval_quick=0, eval_sources="0,9", eval_targets="0,9",

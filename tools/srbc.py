@@ -71,7 +71,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 FORMAT_VERSION = 1
 RUNTIME = ("lcm_url", "sims", "discover_s", "stop_after", "rounds")   # do not change any result
-LATER_DEFAULTS = {"cameras": "", "order": "config", "give_up": 0, "collect_noise": 0.5}     # options added later: left out at these values
+# options added later: left out of config.json at these values (earlier runs resume)
+LATER_DEFAULTS = {"cameras": "", "order": "config", "give_up": 0, "collect_noise": 0.5}
 POOLS = ("eval", "cmi")
 
 

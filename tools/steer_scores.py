@@ -104,7 +104,8 @@ def plots(summary: dict, out_dir: str, label: str = "") -> list[str]:
                                 for k in steps] for tg in tasks])
     paths = []
 
-    if not label and summary_checkpoint(summary) and oracle_of(summary_checkpoint(summary)):
+    ck = summary_checkpoint(summary)
+    if not label and ck and oracle_of(ck):
         label = "policy [oracle]"   # the summary names its checkpoint (provenance)
     who = f"{label}: " if label else ""
     box = "red box: target = source (j = i, no real switch)"
@@ -344,11 +345,15 @@ def summary_checkpoint(summary: dict) -> str:
         if p.exists():
             return str(p)
     sha = ((summary.get("provenance") or {}).get("policy") or {}).get("weights_sha256")
+    if not sha:
+        return ""
+    import results_index   # imports this module
+    from cli import UserError
     try:
-        results = json.loads((root / "docs" / "results" / "index.json").read_text()).get("results", [])
-    except (OSError, ValueError):
-        results = []
-    for r in results if sha else ():
+        results = results_index.load()["results"]
+    except (OSError, ValueError, UserError):
+        results = []   # no readable index: no committed copy to name
+    for r in results:
         if r.get("weights_sha256") == sha and r.get("checkpoint") and (root / r["checkpoint"]).exists():
             return str(root / r["checkpoint"])
     return ""
