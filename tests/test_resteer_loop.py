@@ -7,10 +7,12 @@ import pytest
 
 import dataset
 import resteer_loop
+import steer_scores
 from cli import UserError
 
 STAGES = ["demos", "base", "eval_base", "cmi_base", "steergen", "ft_steergen", "eval_steergen", "cmi_steergen",
-          "srbc", "eval_srbc", "cmi_srbc", "cast_data", "ft_cast", "eval_cast", "cmi_cast"]
+          "srbc", "eval_srbc", "cmi_srbc", "ft_control", "eval_control", "cmi_control",
+          "cast_data", "ft_cast", "eval_cast", "cmi_cast"]
 
 
 def test_srbc_recipe_and_seed_flags_build_the_srbc_args(tmp_path):
@@ -67,12 +69,13 @@ def test_smoke_loop_end_to_end_then_rerun_skips_everything(tmp_path, capsys):
               "ft_steergen/policy/config.json", "srbc/round-00/round.json", "srbc/round-00/ckpt/policy/config.json",
               "cast.rsd.zst", "ft_cast/policy/config.json", "config.json", "cmi_vs_steerability.png", "curves.png"]:
         assert (out / p).exists(), p
-    for lb in ("base", "steergen", "srbc", "cast"):
+    for lb in ("base", "steergen", "srbc", "control", "cast"):
         for p in ("summary.json", "heatmap_grid.png", "score_by_switch_step.png"):
             assert (out / f"eval_{lb}" / p).exists(), (lb, p)
         assert (out / f"cmi_{lb}" / "cmi_summary.json").exists()
     # the four rows, with the evaluations' and CMI scorer's numbers
-    for lb, name in [("base", "base"), ("steergen", "+SteerGen"), ("srbc", "+SteerGen+SRBC"), ("cast", "CAST-style")]:
+    for lb, name in [("base", "base"), ("steergen", "+SteerGen"), ("srbc", "+SteerGen+SRBC"),
+                     ("control", "equal-steps control (no SRBC set)"), ("cast", "CAST-style")]:
         s = json.loads((out / f"eval_{lb}" / "summary.json").read_text())
         c = json.loads((out / f"cmi_{lb}" / "cmi_summary.json").read_text())["overall"]["cmi_normalized"]
         row = [x for x in md.splitlines() if x.startswith(f"| {name} | ") and " ± " in x]   # the main table
@@ -82,6 +85,11 @@ def test_smoke_loop_end_to_end_then_rerun_skips_everything(tmp_path, capsys):
     assert "Rollouts per cell: 2 for base and +SteerGen+SRBC, 1 for the other checkpoints" in md
     demos, _ = dataset.load(str(out / "demos.rsd.zst"))     # 2 tasks x 4 + 2 extra stove demos (--extra-demos)
     assert len(demos["episode_id"]) == 10 and (out / "demos_extra0" / "manifest.json").exists()
+    # SRBC against the equal-steps control: the paired difference over the cells j != i
+    ctl, sr = (steer_scores.cell_rates(json.loads((out / f"eval_{lb}" / "summary.json").read_text()))
+               for lb in ("control", "srbc"))
+    m, e, n = steer_scores.paired(ctl, sr, lambda k: k[0] != k[1])
+    assert n == 4 and f"steerability **{m:+.3f} ± {e:.3f}** (paired over 4 cells j != i)" in md
     assert "H2: Pearson r" in md and "| **total** |" in md and "--preset smoke" in md
     assert ("SRBC recipe: init steergen, demos : bridges : SRBC weights 1:3:15 (per frame), prefix keep, 1 round(s) "
             "of 300 steps; training seed 0 (srbc seed 1).") in md
@@ -91,6 +99,12 @@ def test_smoke_loop_end_to_end_then_rerun_skips_everything(tmp_path, capsys):
     assert info("srbc/round-00/ckpt/policy")["init"]["path"] == str(out / "ft_steergen" / "policy")
     assert [d["weight"] for d in info("srbc/round-00/ckpt/policy")["datasets"]] == [1.0, 3.0, 15.0]
     assert [d["weight"] for d in info("ft_cast/policy")["datasets"]] == [1.0, 3.0]
+    # the control: SRBC's fine-tune without the SRBC set (its init, demos : bridges weights, steps, lr, seed)
+    ctl_t, srbc_t = info("ft_control/policy")["train"], info("srbc/round-00/ckpt/policy")["train"]
+    assert info("ft_control/policy")["init"]["path"] == str(out / "ft_steergen" / "policy")
+    assert [d["weight"] for d in info("ft_control/policy")["datasets"]] == [1.0, 3.0]
+    assert {k: ctl_t[k] for k in ("steps", "lr", "warmup", "seed", "batch", "mix")} == \
+        {k: srbc_t[k] for k in ("steps", "lr", "warmup", "seed", "batch", "mix")} and ctl_t["steps"] == 300
     # CAST-style: every selected bridge cut to its first 5 frames, per-episode arrays consistent
     sg, _ = dataset.load(str(out / "steergen" / "steergen.rsd.zst"))
     ca, meta = dataset.load(str(out / "cast.rsd.zst"))
@@ -112,6 +126,11 @@ def test_smoke_loop_end_to_end_then_rerun_skips_everything(tmp_path, capsys):
     assert all(v["last_run"] == "skipped" for v in st2.values())
     assert {k: v["wall_s"] for k, v in st2.items()} == {k: v["wall_s"] for k, v in json.loads(before).items()}
     assert (out / "results.md").read_text() == md
+    # a run made before --steps-control existed (its config.json lacks the key) resumes, not refused
+    cfg = json.loads((out / "config.json").read_text())
+    (out / "config.json").write_text(json.dumps({k: v for k, v in cfg.items() if k != "steps_control"}))
+    assert resteer_loop.main(args) == 0 and json.loads((out / "config.json").read_text()) == cfg
+    assert "running" not in capsys.readouterr().err
     with pytest.raises(UserError, match="another configuration"):
         resteer_loop.main(resteer_loop.Args(preset="smoke", out=str(out), base_steps=1000))
     with pytest.raises(UserError, match="extra-demos"):

@@ -17,11 +17,16 @@ collect = the SteerGen policy (the smoke preset: the scripted expert, --srbc-pol
 per-dataset shares (--srbc-mix frame|share), --srbc-prefix keep|drop, --srbc-rounds: the last
 round's checkpoint is the row; quick and full: the best oracle-free recipe measured, pair band 0.1:0.9,
 batches of 4 up to 20 attempts, --give-up 4, 1:3:4 per frame, prefix drop; smoke: the paper's 1:3:15,
-keep) · eval/cmi · cast (CAST-style: the selected bridges cut to their first --snippet-frames frames, fine-tuned from base on demos:1,cast:3) · eval/cmi ·
+keep) · eval/cmi · with --steps-control 1 (every preset) ft_control: the equal-steps control, SRBC's
+init fine-tuned for SRBC's steps x rounds on demos : bridges alone (same weights, learning rate,
+warm-up and seed as SRBC's fine-tune, no SRBC episode) · eval/cmi, and results.md gives SRBC's
+paired difference to it (extra steps alone raise a SteerGen policy not yet converged) · cast
+(CAST-style: the selected bridges cut to their first --snippet-frames frames, fine-tuned from base
+on demos:1,cast:3) · eval/cmi ·
 with --sg-random 1 also a random SteerGen subset of the same size (H3) · results (results.md:
 scores ± SE, single-task success (j = i, k = 0), CMI, curves, figures, stage wall times, Pearson r of CMI vs
 steerability with a scatter plot). Base and SRBC are evaluated with --eval-repeats rollouts per
-cell, the side checkpoints (SteerGen, CAST-style, random subset) with --side-repeats. A stage
+cell, the side checkpoints (SteerGen, the control, CAST-style, random subset) with --side-repeats. A stage
 whose output is complete is skipped (the tools resume themselves otherwise); config.json holds the
 resolved presets (a rerun with other values is refused), stages.json every stage's wall time
 (both atomic; an interrupted stage's time counts). --seed s: train_bc seed s in every training
@@ -74,7 +79,7 @@ QUICK = dict(tasks="all", per_task=10, hidden=256, layers=3, batch=256, base_ste
              # the best oracle-free SRBC recipe measured against SteerGen (docs/results/srbc_budget.md: spread W 4,
              # 3 training seeds); not measured to beat SteerGen fine-tuned as long (docs/results/srbc_rounds.md)
              srbc_band="0.1:0.9", srbc_attempts=20, srbc_batch=4, srbc_give_up=4, srbc_weights="1:3:4",
-             srbc_prefix="drop")
+             srbc_prefix="drop", steps_control=1)
 PRESETS = {
     "smoke": dict(QUICK, tasks="open_middle_drawer,turn_on_stove", per_task=4, hidden=64, layers=2, batch=64,
                   base_steps=1500, ft_steps=300, srbc_steps=300, eval_quick=0, eval_sources="0,9", eval_targets="0,9",
@@ -93,9 +98,12 @@ PRESETS = {
 }
 # smoke only: a few-hundred-step policy never succeeds after a switch, so SRBC collects with the scripted expert
 EXPERT = f"{sys.executable} {ROOT / 'tools' / 'expert.py'} --lcm-url {{lcm_url}}"
-ROWS = {"base": "base", "steergen": "+SteerGen", "srbc": "+SteerGen+SRBC", "cast": "CAST-style",
+ROWS = {"base": "base", "steergen": "+SteerGen", "srbc": "+SteerGen+SRBC",
+        "control": "equal-steps control (no SRBC set)", "cast": "CAST-style",
         "steergen_random": "+SteerGen (random subset)"}
 FULL_REPEAT_LABELS = ("base", "srbc")   # evaluated with --eval-repeats; the side checkpoints with --side-repeats
+# keys added after runs were published: an older run's config.json lacks them and resumes with the preset's value
+LATER_KEYS = ("steps_control",)
 CHOICES = dict(srbc_policy=("serve", "expert"), srbc_mix=("frame", "share"), srbc_init=("steergen", "base"),
                srbc_prefix=("keep", "drop"), srbc_order=("repeat", "config"))
 
@@ -148,6 +156,7 @@ class Args:
     srbc_init: str = ""            # SRBC fine-tune (round 0) from steergen (the SteerGen policy) or base (D u D_succ)
     srbc_prefix: str = ""          # SRBC episodes: keep the [0, k) source prefix or drop it (srbc --prefix)
     srbc_rounds: int = -1          # SRBC collect -> fine-tune rounds (srbc --rounds); the last round's is the row
+    steps_control: int = -1        # 1: also the equal-steps control (SRBC's init, SRBC's steps, no SRBC set), evaluated
 
     def check(self) -> None:
         """The preset with its overrides, every value checked (nothing runs yet)."""
@@ -164,6 +173,7 @@ class Args:
             cli.in_range("--" + k.replace("_", "-"), c[k], 1, 100)   # repeat indices < 100
         cli.choice("--eval-quick", c["eval_quick"], (0, 1))
         cli.choice("--sg-random", c["sg_random"], (0, 1))
+        cli.choice("--steps-control", c["steps_control"], (0, 1))
         cli.task_list("--eval-sources", c["eval_sources"])
         cli.task_list("--eval-targets", c["eval_targets"])
         cli.slice_steps("--eval-steps", c["eval_steps"], below=c["step_limit"])
@@ -251,6 +261,16 @@ def srbc_args(c: dict, out: Path, sim_id: str) -> srbc.Args:
                      train_lr=c["ft_lr"], train_warmup=min(200, c["srbc_steps"] // 5), train_batch=c["batch"],
                      step_limit=c["step_limit"], sims=sim_id, discover_s=1.0,
                      policy=EXPERT if c["srbc_policy"] == "expert" else "serve")
+
+
+def control_args(c: dict, out: Path) -> train_bc.Args:
+    """The equal-steps control's fine-tune: what SRBC's fine-tune does (srbc.finetune with srbc_args) without the
+    SRBC set: its init, demos : bridges weights, mix, learning rate, warm-up, batch and seed, for all rounds' steps."""
+    sa = srbc_args(c, out, "")
+    steps = c["srbc_steps"] * c["srbc_rounds"]
+    return train_bc.Args(data=sa.train_data, mix=sa.train_mix, out=str(out / "ft_control"), init=sa.init, steps=steps,
+                         lr=sa.train_lr, warmup=min(sa.train_warmup, steps), batch=sa.train_batch, hidden=c["hidden"],
+                         layers=c["layers"], seed=sa.seed, ckpt_every=max(steps // 4, 1), progress=sys.stderr.isatty())
 
 
 def command(args: Args) -> str:
@@ -428,6 +448,14 @@ def report(loop: Loop, labels: list[str], link) -> str:
         full = " and ".join(ROWS[x] for x in FULL_REPEAT_LABELS)
         lines += ["", f"Rollouts per cell: {cfg['eval_repeats']} for {full}, "
                   f"{cfg['side_repeats']} for the other checkpoints (same grid, same layout seeds)."]
+    ctl = [x for x in rows if x["label"] == "control"]
+    if ctl and any(x["label"] == "srbc" for x in rows):
+        rates = {x["label"]: steer_scores.cell_rates(x["s"]) for x in rows}
+        m, e, n = steer_scores.paired(rates["control"], rates["srbc"], lambda k: k[0] != k[1]) \
+            if rates["control"] and rates["srbc"] else (float("nan"),) * 2 + (0,)
+        lines += ["", f"SRBC against the equal-steps control ({ROWS['control']}: SRBC's init fine-tuned as many "
+                  f"steps on demos and bridges alone): steerability **{m:+.3f} ± {f(e)}** (paired over {n} cells "
+                  f"j != i); against {ROWS['steergen']} it also gains the extra fine-tune steps."]
     lines += ["", f"H2: Pearson r of CMI vs steerability over these {len(rows)} checkpoints: **{f(r)}** "
               f"([scatter]({link(loop.out / 'cmi_vs_steerability.png')}))", "",
               f"## Per source task and switch step ([curves]({link(loop.out / 'curves.png')}))", "",
@@ -448,7 +476,8 @@ def main(args: Args) -> int:
     extra_demo_sets(cfg["extra_demos"])     # a bad spec fails before anything runs
     out = Path(args.out or f"runs/resteer_{args.preset}")
     out.mkdir(parents=True, exist_ok=True)
-    if (out / "config.json").exists() and json.loads((out / "config.json").read_text()) != cfg:
+    saved = json.loads((out / "config.json").read_text()) if (out / "config.json").exists() else None
+    if saved is not None and {**{k: cfg[k] for k in LATER_KEYS}, **saved} != cfg:
         raise UserError(f"{out} holds a ReSteer run with another configuration; use another --out")
     write_json(out / "config.json", cfg)
     loop, c = Loop(args, cfg, out), cfg
@@ -489,6 +518,12 @@ def main(args: Args) -> int:
         ckpt["srbc"] = last / "ckpt" / "policy"
         loop.evaluate("srbc", ckpt["srbc"])
         loop.cmi("srbc", ckpt["srbc"])
+        if c["steps_control"]:
+            ta = control_args(c, out)
+            loop.stage("ft_control", Path(ta.out) / "policy" / "config.json", lambda: train_bc.main(ta))
+            ckpt["control"] = Path(ta.out) / "policy"
+            loop.evaluate("control", ckpt["control"])
+            loop.cmi("control", ckpt["control"])
         cast = out / "cast.rsd.zst"
         loop.stage("cast_data", cast, lambda: print(json.dumps(first_snippet(
             str(sg / "steergen.rsd.zst"), str(cast), c["snippet_frames"]))))
