@@ -3,6 +3,7 @@ and over cells, single-task, [oracle], refusals, JSON) on synthetic 3-task summa
 and results_index's "Over training seeds" table for a group of entries."""
 import json
 import math
+from pathlib import Path
 import subprocess
 import sys
 
@@ -195,6 +196,28 @@ def test_results_index_table_over_training_seeds(grid, monkeypatch):
     assert "| B [oracle] | quick | 2 (0, 1) | 0.646 ± 0.104 | reference |" in results_index.table(index)
     index["results"] = index["results"][:3]                            # B with one entry: no group of B
     assert "| B" not in results_index.table(index).split("Over training seeds", 1)[1]
+
+
+def test_results_index_table_pairs_groups_only_on_their_own_evaluation_seed(grid, monkeypatch):
+    tmp, a, b = grid
+    monkeypatch.setattr(results_index, "ROOT", tmp)
+    monkeypatch.setattr(results_index, "INDEX", tmp / "docs" / "results" / "index.json")
+    ca, cb = tmp / "ckpt" / "A", tmp / "ckpt" / "B"     # the same checkpoints on fresh layouts (eval seed 2)
+    e2 = {g: [write(tmp, f"{g}{s}e2", records(r), str(c), f"{g.lower()}{s}" * 32, eval_seed=2)
+              for s, r in enumerate(rs)] for g, c, rs in (("A", ca, [0.5, 0.5]), ("B", cb, [0.75, 1.0]))}
+    for group, paths in (("A", a[:2]), ("B", b[:2]), ("A on seed 2", e2["A"]), ("B on seed 2", e2["B"])):
+        for seed, p in enumerate(paths):
+            assert results_index.main(["add", str(Path(p).parent), "--label", f"{group}-s{seed}", "--method", "m",
+                                       "--group", group, "--train-seed", str(seed)]) == 0
+    seeds = results_index.table(results_index.load(results_index.INDEX)).split("Over training seeds", 1)[1]
+    rows = {r.split(" | ")[0][2:]: r for r in seeds.splitlines() if r.startswith("| A") or r.startswith("| B")}
+    assert rows["A"].startswith("| A | quick, eval seed 0 | 2 (0, 1) | 0.375 ± 0.125 | reference | reference |")
+    assert rows["B [oracle]"].startswith("| B [oracle] | quick, eval seed 0 |") and "+0.271" in rows["B [oracle]"]
+    # seed 2 has no index reference: its first group is its reference, B's Δ is paired on seed 2's layouts
+    assert rows["A on seed 2"].startswith("| A on seed 2 | quick, eval seed 2 | 2 (0, 1) | 0.500 ± 0.000 | "
+                                          "reference |")
+    assert "| +0.375 ± 0.125 | +0.375 ± 0.000 (12 cells) |" in rows["B on seed 2 [oracle]"]
+    assert "evaluation seed 2 (quick): Δ to A on seed 2." in seeds
 
 
 def test_a_committed_result_whose_run_directory_is_gone_keeps_its_oracle_tag(tmp_path, capsys):

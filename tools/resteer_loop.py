@@ -77,7 +77,8 @@ QUICK = dict(tasks="all", per_task=10, hidden=256, layers=3, batch=256, base_ste
              srbc_policy="serve", snippet_frames=5, side_repeats=1, extra_demos="", seed=0, srbc_mix="frame",
              srbc_init="steergen", srbc_rounds=1, srbc_order="repeat",
              # the best oracle-free SRBC recipe measured against SteerGen (docs/results/srbc_budget.md: spread W 4,
-             # 3 training seeds); not measured to beat SteerGen fine-tuned as long (docs/results/srbc_rounds.md)
+             # 3 training seeds); against SteerGen fine-tuned as long it helps only once SteerGen has converged
+             # (docs/results/srbc_rounds.md, srbc_converged.md)
              srbc_band="0.1:0.9", srbc_attempts=20, srbc_batch=4, srbc_give_up=4, srbc_weights="1:3:4",
              srbc_prefix="drop", steps_control=1)
 PRESETS = {

@@ -20,9 +20,10 @@ method (entries without them, as all older ones, are single results). `table` th
 training seeds" table (tools/seed_report.py's numbers) for every group with >= 2 entries on one
 protocol (whose entries then have no row of their own in the headline table; `table --all` shows
 them): seeds, steerability mean ± SE over seeds, and the paired difference to the reference group of
-that protocol, over seeds (paired by train seed) and over the j != i cells. The reference
-is the group named by the index's top-level "reference" field (edit index.json) if it has entries on
-that protocol, else the protocol's first group in index order. Without groups the table is as before.
+that protocol and evaluation seed (pairs need the same layouts), over seeds (paired by train seed)
+and over the j != i cells. The reference is the group named by the index's top-level "reference"
+field (edit index.json) if it has entries there, else the first group of that protocol and evaluation
+seed in index order (said under the table). Without groups the table is as before.
 """
 from __future__ import annotations
 
@@ -200,9 +201,16 @@ def seeds_table(index: dict) -> str:
             "cells with j != i (± SE over cells)", "",
             "| group | protocol | seeds (train seeds) | steerability (j != i) | Δ over seeds | Δ over cells | "
             "single-task (j = i, k = 0) |", "|---|---|---|---|---|---|---|"]
-    for protocol in dict.fromkeys(p for p, _ in groups):
-        names = [g for p, g in groups if p == protocol]
+    # paired differences need the same layouts: one comparison per (protocol, evaluation seed); a seed
+    # without the index's reference group is compared with its first group
+    seed_of = {key: g[0].get("eval_seed") for key, g in groups.items()}
+    domains = dict.fromkeys((p, seed_of[(p, g)]) for p, g in groups)
+    others = []
+    for protocol, eval_seed in domains:
+        names = [g for p, g in groups if p == protocol and seed_of[(p, g)] == eval_seed]
         ref = index.get("reference") if index.get("reference") in names else names[0]
+        if ref != index.get("reference"):
+            others.append(f"evaluation seed {eval_seed} ({protocol}): Δ to {ref}")
         runs = {g: [seed_report.load_run(str(ROOT / e["summary"])) for e in groups[(protocol, g)]] for g in names}
         seed_report.check_compatible([r for g in names for r in runs[g]])
         for g in names:
@@ -216,13 +224,17 @@ def seeds_table(index: dict) -> str:
                 ds = None   # not the same training seeds: no pairing over seeds
             st = m["single_task"]
             rows.append("| " + " | ".join([
-                g + (" [oracle]" if any(e["oracle"] for e in es) else ""), protocol,
+                g + (" [oracle]" if any(e["oracle"] for e in es) else ""),
+                protocol + ("" if len(domains) == 1 else f", eval seed {eval_seed}"),
                 f"{len(es)} ({', '.join('?' if s is None else str(s) for s in seeds)})",
                 seed_report.fmt(m["steerability"]["mean"], m["steerability"]["se"]),
                 "reference" if g == ref else (seed_report.fmt(ds["mean"], ds["se"], "+") if ds else "—"),
                 "reference" if g == ref else (seed_report.fmt(dc["mean"], dc["se"], "+") + f" ({dc['cells']} cells)"
                                               if dc["cells"] else "—"),
                 seed_report.fmt(st["mean"], st["se"]) if st else "—"]) + " |")
+    if others:
+        rows += ["", "Δ is paired on the same layouts, so groups on another evaluation seed are compared with that "
+                 "seed's own reference: " + "; ".join(others) + "."]
     return "\n".join(rows) + "\n"
 
 
