@@ -454,9 +454,9 @@ def report(loop: Loop, labels: list[str], link) -> str:
         rates = {x["label"]: steer_scores.cell_rates(x["s"]) for x in rows}
         m, e, n = steer_scores.paired(rates["control"], rates["srbc"], lambda k: k[0] != k[1]) \
             if rates["control"] and rates["srbc"] else (float("nan"),) * 2 + (0,)
-        lines += ["", f"SRBC against the equal-steps control ({ROWS['control']}: SRBC's init fine-tuned as many "
-                  f"steps on demos and bridges alone): steerability **{m:+.3f} ± {f(e)}** (paired over {n} cells "
-                  f"j != i); against {ROWS['steergen']} it also gains the extra fine-tune steps."]
+        lines += ["", f"SRBC against the equal-steps control (SRBC's init fine-tuned as many steps on demos and "
+                  f"bridges alone, no SRBC set): steerability **{m:+.3f} ± {f(e)}** (paired over {n} cells j != i); "
+                  f"against {ROWS['steergen']} it also gains the extra fine-tune steps."]
     lines += ["", f"H2: Pearson r of CMI vs steerability over these {len(rows)} checkpoints: **{f(r)}** "
               f"([scatter]({link(loop.out / 'cmi_vs_steerability.png')}))", "",
               f"## Per source task and switch step ([curves]({link(loop.out / 'curves.png')}))", "",
