@@ -264,14 +264,10 @@ def srbc_args(c: dict, out: Path, sim_id: str) -> srbc.Args:
                      policy=EXPERT if c["srbc_policy"] == "expert" else "serve")
 
 
-def control_args(c: dict, out: Path) -> train_bc.Args:
-    """The equal-steps control's fine-tune: what SRBC's fine-tune does (srbc.finetune with srbc_args) without the
-    SRBC set: its init, demos : bridges weights, mix, learning rate, warm-up, batch and seed, for all rounds' steps."""
+def control_args(c: dict, out: Path) -> srbc.Args:
+    """The equal-steps control: SRBC's fine-tune arguments for all rounds' steps, run without the SRBC set."""
     sa = srbc_args(c, out, "")
-    steps = c["srbc_steps"] * c["srbc_rounds"]
-    return train_bc.Args(data=sa.train_data, mix=sa.train_mix, out=str(out / "ft_control"), init=sa.init, steps=steps,
-                         lr=sa.train_lr, warmup=min(sa.train_warmup, steps), batch=sa.train_batch, hidden=c["hidden"],
-                         layers=c["layers"], seed=sa.seed, ckpt_every=max(steps // 4, 1), progress=sys.stderr.isatty())
+    return srbc.Args(**{**asdict(sa), "train_steps": c["srbc_steps"] * c["srbc_rounds"]})
 
 
 def command(args: Args) -> str:
@@ -449,11 +445,10 @@ def report(loop: Loop, labels: list[str], link) -> str:
         full = " and ".join(ROWS[x] for x in FULL_REPEAT_LABELS)
         lines += ["", f"Rollouts per cell: {cfg['eval_repeats']} for {full}, "
                   f"{cfg['side_repeats']} for the other checkpoints (same grid, same layout seeds)."]
-    ctl = [x for x in rows if x["label"] == "control"]
-    if ctl and any(x["label"] == "srbc" for x in rows):
-        rates = {x["label"]: steer_scores.cell_rates(x["s"]) for x in rows}
-        m, e, n = steer_scores.paired(rates["control"], rates["srbc"], lambda k: k[0] != k[1]) \
-            if rates["control"] and rates["srbc"] else (float("nan"),) * 2 + (0,)
+    by = {x["label"]: x for x in rows}
+    if "control" in by and "srbc" in by:
+        rc, rs = (steer_scores.cell_rates(by[lb]["s"]) for lb in ("control", "srbc"))
+        m, e, n = steer_scores.paired(rc, rs, lambda k: k[0] != k[1]) if rc and rs else (float("nan"),) * 2 + (0,)
         lines += ["", f"SRBC against the equal-steps control (SRBC's init fine-tuned as many steps on demos and "
                   f"bridges alone, no SRBC set): steerability **{m:+.3f} ± {f(e)}** (paired over {n} cells j != i); "
                   f"against {ROWS['steergen']} it also gains the extra fine-tune steps."]
@@ -520,9 +515,9 @@ def main(args: Args) -> int:
         loop.evaluate("srbc", ckpt["srbc"])
         loop.cmi("srbc", ckpt["srbc"])
         if c["steps_control"]:
-            ta = control_args(c, out)
-            loop.stage("ft_control", Path(ta.out) / "policy" / "config.json", lambda: train_bc.main(ta))
-            ckpt["control"] = Path(ta.out) / "policy"
+            ca, ctl = control_args(c, out), out / "ft_control"
+            loop.stage("ft_control", ctl / "policy" / "config.json", lambda: srbc.finetune(ca, ca.init, None, ctl))
+            ckpt["control"] = ctl / "policy"
             loop.evaluate("control", ckpt["control"])
             loop.cmi("control", ckpt["control"])
         cast = out / "cast.rsd.zst"

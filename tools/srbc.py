@@ -397,13 +397,15 @@ def build_dataset(episodes: list[dict], path: Path, meta_extra: dict, prefix: st
     return {"episodes": len(eps), "frames": int(len(arrays["step"])), "sha256": sha256(path)}
 
 
-def finetune(args: Args, init: str, srbc_path: Path, out: Path) -> str:
+def finetune(args: Args, init: str, srbc_path: Path | None, out: Path) -> str:
+    """Fine-tune init on --train-data plus the SRBC set at --srbc-weight (None: without it, the
+    equal-steps control) -> out/policy."""
     init = cli.checkpoint("--init", init)              # a run directory means its policy/
     try:
         model = json.loads((Path(init) / "config.json").read_text())
     except (OSError, ValueError) as e:
         raise UserError(f"--init {init}: {e}") from None
-    data = ",".join(x for x in (args.train_data, f"{srbc_path}:{args.srbc_weight:g}") if x)
+    data = ",".join(x for x in (args.train_data, srbc_path and f"{srbc_path}:{args.srbc_weight:g}") if x)
     ta = train_bc.Args(data=data, mix=args.train_mix, out=str(out), init=init, steps=args.train_steps, lr=args.train_lr,
                        warmup=min(args.train_warmup, args.train_steps), batch=args.train_batch,
                        threads=args.train_threads, hidden=model["model"]["hidden"], layers=model["model"]["layers"],
