@@ -3,6 +3,7 @@ every channel (>= 20,000 byte-level messages, >= 3,000 well-formed hostile ones)
 memory, and the evaluation's summary is identical to the same grid run without the flood."""
 import itertools
 import json
+import os
 import random
 import subprocess
 import sys
@@ -24,46 +25,39 @@ CHANNELS = [OBS, ACTION, INSTRUCTION, INSTRUCTION2, SIM_CMD, SIM_INFO, EVENT, SA
             IMAGE_PREFIX + "AGENTVIEW", "RESTEER_SIGNED", "SOMEONE_ELSES_CHANNEL"]
 
 
-def rss_kb(pid: int) -> int:
+def hwm_kb(pid: int) -> int:
+    """The process's resident-set high-water mark (VmHWM): its exact peak so far, not a sample."""
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
+        if line.startswith("VmHWM:"):
             return int(line.split()[1])
-    return 0
-
-
-class Watch(threading.Thread):
-    """Samples the resident set size of some processes until stopped."""
-
-    def __init__(self, pids):
-        super().__init__(daemon=True)
-        self.pids, self.peak, self.stop = pids, {p: 0 for p in pids}, threading.Event()
-
-    def run(self):
-        while not self.stop.is_set():
-            for p in self.pids:
-                try:
-                    self.peak[p] = max(self.peak[p], rss_kb(p))
-                except (FileNotFoundError, ProcessLookupError):
-                    pass
-            time.sleep(0.05)
+    raise AssertionError(f"no VmHWM for pid {pid}")
 
 
 def evaluate(url, out):
-    """Run the evaluator as its own process; returns (summary without paths, peak RSS kB, stderr)."""
+    """Run the evaluator as its own process; returns (summary without paths, peak RSS kB, stderr).
+    The peak is the kernel's ru_maxrss of the reaped child (exact, whatever the machine's load)."""
     p = subprocess.Popen([sys.executable, str(ROOT / "tools" / "evaluate.py"), "--out", str(out),
                           "--lcm-url", url, *GRID], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    w = Watch([p.pid])
-    w.start()
-    try:
-        _, err = p.communicate(timeout=240)
-    except subprocess.TimeoutExpired:
-        p.kill()
-        _, err = p.communicate()
-        raise AssertionError("evaluation hung: " + err[-3000:]) from None
-    w.stop.set()
+    err = []
+    reader = threading.Thread(target=lambda: err.append(p.stderr.read()), daemon=True)
+    reader.start()
+    deadline = time.monotonic() + 240
+    while True:
+        pid, status, usage = os.wait4(p.pid, os.WNOHANG)
+        if pid:
+            break
+        if time.monotonic() > deadline:
+            p.kill()
+            os.wait4(p.pid, 0)
+            reader.join(5)
+            raise AssertionError("evaluation hung: " + "".join(err)[-3000:])
+        time.sleep(0.05)
+    p.returncode = os.waitstatus_to_exitcode(status)
+    reader.join(5)
+    err = "".join(err)
     assert p.returncode == 0, err[-2000:]
     s = json.loads((out / "summary.json").read_text())
-    return s, w.peak[p.pid], err
+    return s, usage.ru_maxrss, err
 
 
 def test_hostile_flood_changes_nothing(tmp_path):
@@ -86,9 +80,7 @@ def test_hostile_flood_changes_nothing(tmp_path):
             for sub in subs:
                 bus.lc.unsubscribe(sub)
             assert reference["num_rollouts"] == 36 and len(real) == 200
-            base = {p: rss_kb(p) for p in (sim.proc.pid, pol.pid)}
-            watch = Watch(list(base))
-            watch.start()
+            base = {p: hwm_kb(p) for p in (sim.proc.pid, pol.pid)}
             sent = {"bytes": 0, "well_formed": 0}
             done = threading.Event()
 
@@ -112,16 +104,16 @@ def test_hostile_flood_changes_nothing(tmp_path):
             fuzzed, fuzz_rss, err = evaluate(url, tmp_path / "fuzzed")
             done.set()
             f.join(5)
-            watch.stop.set()
             assert sent["bytes"] >= N_BYTE_LEVEL and sent["well_formed"] >= N_WELL_FORMED, (
                 f"the evaluation ended before the flood was sent: {sent}")
             assert sim.proc.poll() is None, "sim died: " + "\n".join(sim.stderr_lines()[-5:])
             assert pol.poll() is None, "policy process died"
             assert fuzzed == reference
+            # peaks past what the same processes reached without the flood (high-water marks: exact)
             for pid, name in ((sim.proc.pid, "sim"), (pol.pid, "policy")):
-                growth_mb = (watch.peak[pid] - base[pid]) / 1024
+                growth_mb = (hwm_kb(pid) - base[pid]) / 1024
                 assert growth_mb < 20, f"{name} grew {growth_mb:.1f} MB"
-            assert (fuzz_rss - ref_rss) / 1024 < 20, "evaluator"
+            assert (fuzz_rss - ref_rss) / 1024 < 20, f"evaluator peak {ref_rss} kB -> {fuzz_rss} kB"
             # the refusals were counted, not hidden
             assert any("rejected" in ln for ln in sim.stderr_lines())
         finally:
