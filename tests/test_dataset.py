@@ -283,6 +283,43 @@ def test_from_switch_keeps_each_episodes_frames_from_its_instruction_change(tmp_
     assert res.returncode != 0 and res.stderr.strip().startswith("error:") and len(res.stderr.strip().splitlines()) == 1
 
 
+def test_split_step_start_writes_whole_episodes_per_start_step(tmp_path):
+    import train_bc
+    arrays, meta = switch_dataset()
+    third = {"task_id": [3, 3], "step": [40, 41], "episode": [2, 2], "action": np.full((2, 7), -1.0)}
+    arrays = {n: np.concatenate([a, np.asarray(third[n], a.dtype)]) for n, a in arrays.items() if n in third} | {
+        "episode_frame_start": np.array([0, 6, 9], np.int64), "episode_frame_count": np.array([6, 3, 2], np.int32),
+        "episode_step_start": np.array([4, 0, 40], np.int32), "episode_id": np.array([7, 8, 9], np.int64),
+        "final_state_qpos": np.arange(9.0).reshape(3, 3)}
+    meta = dict(meta, episode_files=["a.log", "b.log", "c.log"], counts={"episodes": 3, "frames": 11})
+    parts = dataset.split_by_step_start(arrays, meta)
+    assert sorted(parts) == [0, 4, 40]
+    a, m = parts[40]                                              # the last episode alone, renumbered 0
+    assert a["episode"].tolist() == [0, 0] and a["step"].tolist() == [40, 41] and a["action"].min() == -1
+    assert a["episode_frame_start"].tolist() == [0] and a["episode_frame_count"].tolist() == [2]
+    assert a["episode_id"].tolist() == [9] and a["final_state_qpos"].tolist() == [[6.0, 7.0, 8.0]]
+    assert m["episode_files"] == ["c.log"] and m["counts"] == {"episodes": 1, "frames": 2}
+    assert m["filters"] == [{"episode_step_start": 40, "episodes_in": 3, "episodes_out": 1}] and "filters" not in meta
+    a, m = parts[4]
+    assert a["step"].tolist() == [0, 1, 2, 3, 4, 5] and a["episode_id"].tolist() == [7] and m["episode_files"] == ["a.log"]
+    assert train_bc.chunk_index(a["episode"], 3)[0][-1].tolist() == [5, 5, 5]   # chunks stay inside the episode
+    with pytest.raises(ValueError, match="one per episode"):
+        dataset.keep_episodes(dict(arrays, episode_id=arrays["episode_id"][:2]), meta, np.ones(3, bool))
+    # the CLI: one file per start step, listed on stdout; their frames add up to the input's
+    src = tmp_path / "in.rsd.zst"
+    dataset.save(str(src), arrays, meta)
+    res = subprocess.run([sys.executable, str(ROOT / "tools" / "dataset.py"), str(src), "--split-step-start",
+                          str(tmp_path / "by_k")], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    rows = [ln.split("\t") for ln in res.stdout.splitlines() if ln.startswith("split")]
+    assert [r[1] for r in rows] == ["0", "4", "40"] and [r[4] for r in rows] == ["3 frames", "6 frames", "2 frames"]
+    back, bm = dataset.load(str(tmp_path / "by_k" / "k040.rsd.zst"))
+    assert back["step"].tolist() == [40, 41] and len(bm["filters"][0]["input_sha256"]) == 64
+    res = subprocess.run([sys.executable, str(ROOT / "tools" / "dataset.py"), str(src), "--split-step-start",
+                          str(tmp_path / "x"), "--from-switch", str(tmp_path / "y.rsd.zst")], capture_output=True, text=True)
+    assert res.returncode != 0 and res.stderr.strip().startswith("error:")
+
+
 # ---------------------------------------------------------------------------- camera frames (format 2)
 def with_images(events, drop_step=None):
     """events plus, after each observation, its agentview JPEG frame (none for step drop_step)."""

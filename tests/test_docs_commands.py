@@ -28,7 +28,7 @@ RECORDS = {"results.md", "performance.md"}
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 PATH = re.compile(r"(?<![\w/.-])((?:data|ckpt|docs|tools|bench|sim|tests|lcmtypes|policy)/[\w./*{},-]*[\w*}])")
 # flags whose value is a file or directory the command writes
-OUT_FLAGS = {"--out", "-f", "--record", "--from-switch", "--plot", "--write", "--out-dir", "--save", "-o"}
+OUT_FLAGS = {"--out", "-f", "--record", "--from-switch", "--split-step-start", "--plot", "--write", "--out-dir", "--save", "-o"}
 SHELL_WORDS = {"&", "&&", "|", ";", ">", "2>", ">>"}
 
 

@@ -3,6 +3,7 @@
     .venv/bin/python tools/dataset.py runs/demos.rsd.zst          # summary on stdout
     .venv/bin/python -c 'import dataset; a, m = dataset.load("runs/demos.rsd.zst"); print(a["action"].shape)'
     .venv/bin/python tools/dataset.py runs/srbc/round-00/srbc.rsd.zst --from-switch runs/srbc_after.rsd.zst
+    .venv/bin/python tools/dataset.py runs/srbc_after.rsd.zst --split-step-start runs/srbc_by_k   # kNNN.rsd.zst per switch step
 
 A dataset file is one zstd frame (python `zstandard`, level LEVEL) holding an uncompressed
 zip: one `NAME.npy` member per array (numpy's own .npy format, like an .npz) and one
@@ -217,17 +218,69 @@ def from_switch(arrays: dict[str, np.ndarray], meta: dict) -> tuple[dict[str, np
     return out, m
 
 
+def keep_episodes(arrays: dict[str, np.ndarray], meta: dict, keep: np.ndarray) -> tuple[dict, dict]:
+    """A copy with the episodes where `keep` (one bool per episode) holds, whole: their per-episode
+    arrays and meta lists (episode_*), their frames, `episode` re-numbered 0..E-1 in the same order."""
+    starts, counts = arrays["episode_frame_start"].astype(np.int64), arrays["episode_frame_count"].astype(np.int64)
+    n_ep, n_frames = len(starts), len(arrays["step"])
+    if keep.shape != (n_ep,):
+        raise ValueError(f"keep mask of shape {keep.shape} for {n_ep} episodes")
+    frames = np.repeat(keep, counts)
+    if len(frames) != n_frames:
+        raise ValueError(f"episode_frame_count sums to {len(frames)}, not the {n_frames} frames")
+    out = {}
+    _keep_images(arrays, out, frames)
+    for name, a in arrays.items():
+        if name in out:
+            continue
+        if name.startswith(("episode_", "final_")):
+            if len(a) != n_ep:
+                raise ValueError(f"array {name!r} has {len(a)} rows, not one per episode ({n_ep})")
+            out[name] = a[keep]
+        elif len(a) != n_frames:
+            raise ValueError(f"array {name!r} has {len(a)} rows, not one per frame ({n_frames})")
+        else:
+            out[name] = a[frames]
+    kept = counts[keep]
+    out["episode_frame_start"] = (np.cumsum(kept) - kept).astype(arrays["episode_frame_start"].dtype)
+    if "episode" in arrays:
+        out["episode"] = np.repeat(np.arange(len(kept)), kept).astype(arrays["episode"].dtype)
+    m = dict(meta)
+    for name, v in meta.items():
+        if name.startswith("episode_") and isinstance(v, list) and len(v) == n_ep:
+            m[name] = [x for x, k in zip(v, keep) if k]
+    m["counts"] = dict(meta.get("counts", {}), episodes=int(keep.sum()), frames=int(frames.sum()))
+    return out, m
+
+
+def split_by_step_start(arrays: dict[str, np.ndarray], meta: dict) -> dict[int, tuple[dict, dict]]:
+    """One dataset per episode_step_start value (an SRBC set after --from-switch: one per switch step k),
+    each its episodes whole, so they can be co-trained at different weights (train_bc --data A:w,B:v)."""
+    step_start = arrays["episode_step_start"]
+    parts = {}
+    for k in sorted(set(step_start.tolist())):
+        keep = step_start == k
+        out, m = keep_episodes(arrays, meta, keep)
+        m["filters"] = list(meta.get("filters", [])) + [{"episode_step_start": int(k), "episodes_in": len(keep),
+                                                         "episodes_out": int(keep.sum())}]
+        parts[int(k)] = (out, m)
+    return parts
+
+
 # ---------------------------------------------------------------------------- summary
 @dataclass
 class Args:
     path: str = ""          # dataset file to summarise (or filter)
     from_switch: str = ""   # write a copy with only each episode's frames from its last instruction change on
+    split_step_start: str = ""  # write DIR/kNNN.rsd.zst: one dataset per episode start step NNN (whole episodes)
 
     def check(self) -> None:
         import cli
         cli.in_file("path", self.path)
         if self.from_switch:
             cli.out_file("--from-switch", self.from_switch)
+        if self.from_switch and self.split_step_start:
+            raise cli.UserError("--from-switch and --split-step-start: one at a time")
 
 
 def summary(arrays: dict[str, np.ndarray], meta: dict) -> list[str]:
@@ -268,6 +321,17 @@ def main(args: Args) -> int:
         meta["filters"][-1]["input_sha256"] = hashlib.sha256(data).hexdigest()
         save(args.from_switch, arrays, meta)
     print("\n".join(summary(arrays, meta)))
+    if args.split_step_start:
+        try:
+            parts = split_by_step_start(arrays, meta)
+        except (KeyError, ValueError) as e:
+            raise SystemExit(f"error: {args.path}: cannot split: {e}") from None
+        Path(args.split_step_start).mkdir(parents=True, exist_ok=True)
+        for k, (a, m) in parts.items():
+            m["filters"][-1]["input_sha256"] = hashlib.sha256(data).hexdigest()
+            path = str(Path(args.split_step_start) / f"k{k:03d}{SUFFIX}")
+            save(path, a, m)
+            print(f"split\t{k}\t{path}\t{len(a['episode_id'])} episodes\t{len(a['step'])} frames")
     return 0
 
 
@@ -279,4 +343,7 @@ if __name__ == "__main__":
     p.add_argument("--from-switch", default="", metavar="OUT",
                    help="write OUT: only each episode's frames from its last instruction change on "
                    "(default: none, only the summary)")
+    p.add_argument("--split-step-start", default="", metavar="DIR",
+                   help="write DIR/kNNN.rsd.zst: the episodes starting at step NNN, one file per start step "
+                   "(an SRBC set after --from-switch: one per switch step; default: none)")
     sys.exit(main(cli.check_args(Args(**vars(p.parse_args())))))
