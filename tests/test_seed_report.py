@@ -42,9 +42,10 @@ def checkpoint(tmp_path, name: str, oracle: str = "") -> str:
 
 
 def write(tmp_path, name: str, recs: list[dict], ckpt: str, sha: str, *, eval_seed=0, protocol="quick",
-          steps=STEPS, provenance=True) -> str:
+          steps=STEPS, provenance=True, per_task=4) -> str:
     s = steer_scores.summarize(recs, TASKS, steps, {"switch_steps": steps, "repeats": REPEATS, "seed": eval_seed,
-                                                    "layout_purpose": "eval", "single_task": 0 if steps != [0] else 4})
+                                                    "layout_purpose": "eval",
+                                                    "single_task": 0 if steps != [0] else per_task})
     if provenance:
         s["provenance"] = {"policy": {"checkpoint": ckpt, "weights_sha256": sha, "noise_scale": 0.5},
                            "seed": eval_seed, "protocol": protocol, "format_version": 1}
@@ -218,6 +219,30 @@ def test_results_index_table_pairs_groups_only_on_their_own_evaluation_seed(grid
                                           "reference |")
     assert "| +0.375 ± 0.125 | +0.375 ± 0.000 (12 cells) |" in rows["B on seed 2 [oracle]"]
     assert "evaluation seed 2 (quick): Δ to A on seed 2." in seeds
+
+
+def test_results_index_table_pairs_single_task_groups_only_on_the_same_grid(grid, monkeypatch):
+    """Single-task groups of 4 and of 8 rollouts per task are two grids: each is its own comparison."""
+    tmp, a, b = grid
+    monkeypatch.setattr(results_index, "ROOT", tmp)
+    monkeypatch.setattr(results_index, "INDEX", tmp / "docs" / "results" / "index.json")
+    ca, cb = tmp / "ckpt" / "A", tmp / "ckpt" / "B"
+    plain = {(g, n): [write(tmp, f"{g}{s}st{n}", records(1.0, same={0: r}, steps=[0]), str(c), f"{g.lower()}{s}{n}" * 16,
+                            protocol="single_task", steps=[0], per_task=n) for s, r in enumerate(rates)]
+             for g, c, n, rates in (("A", ca, 4, [0.5, 0.75]), ("B", cb, 4, [1.0, 1.0]), ("B", cb, 8, [0.25, 0.5]))}
+    for group, paths in (("A", a[:2]), ("A plain", plain[("A", 4)]), ("B plain", plain[("B", 4)]),
+                         ("B plain, 8 per task", plain[("B", 8)])):
+        for seed, p in enumerate(paths):
+            assert results_index.main(["add", str(Path(p).parent), "--label", f"{group}-s{seed}", "--method", "m",
+                                       "--group", group, "--train-seed", str(seed)]) == 0
+    seeds = results_index.table(results_index.load(results_index.INDEX)).split("Over training seeds", 1)[1]
+    rows = {r.split(" | ")[0][2:]: r for r in seeds.splitlines() if r.startswith(("| A", "| B"))}
+    assert rows["A plain"].startswith("| A plain | single_task, eval seed 0, 4 per task | 2 (0, 1) |")
+    assert rows["B plain [oracle]"].startswith("| B plain [oracle] | single_task, eval seed 0, 4 per task |")
+    assert rows["B plain, 8 per task [oracle]"].startswith(
+        "| B plain, 8 per task [oracle] | single_task, eval seed 0, 8 per task | 2 (0, 1) | — | reference | reference |")
+    assert "evaluation seed 0 (single_task, 8 per task): Δ to B plain, 8 per task." in seeds
+    assert rows["A"].startswith("| A | quick, eval seed 0 | 2 (0, 1) | 0.375 ± 0.125 | reference |")
 
 
 def test_a_committed_result_whose_run_directory_is_gone_keeps_its_oracle_tag(tmp_path, capsys):

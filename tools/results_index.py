@@ -201,17 +201,27 @@ def seeds_table(index: dict) -> str:
             "cells with j != i (± SE over cells)", "",
             "| group | protocol | seeds (train seeds) | steerability (j != i) | Δ over seeds | Δ over cells | "
             "single-task (j = i, k = 0) |", "|---|---|---|---|---|---|---|"]
-    # paired differences need the same layouts: one comparison per (protocol, evaluation seed); a seed
-    # without the index's reference group is compared with its first group
-    seed_of = {key: g[0].get("eval_seed") for key, g in groups.items()}
-    domains = dict.fromkeys((p, seed_of[(p, g)]) for p, g in groups)
+    # paired differences need the same layouts and grid: one comparison per (protocol, evaluation seed, grid,
+    # e.g. single-task runs of 10 or 20 rollouts per task); a domain without the index's reference group is
+    # compared with its first group
+    runs_of = {key: [seed_report.load_run(str(ROOT / e["summary"])) for e in g] for key, g in groups.items()}
+    grid_of = {key: seed_report.protocol_of(r[0].summary)["grid"] for key, r in runs_of.items()}
+    dom_of = {key: (key[0], g[0].get("eval_seed"), json.dumps(grid_of[key], sort_keys=True))
+              for key, g in groups.items()}
+    domains = list(dict.fromkeys(dom_of.values()))
+    grids_of = {(p, s): [d for d in domains if d[:2] == (p, s)] for p, s, _ in domains}
     others = []
-    for protocol, eval_seed in domains:
-        names = [g for p, g in groups if p == protocol and seed_of[(p, g)] == eval_seed]
+    for dom in domains:
+        protocol, eval_seed, grid = dom
+        name = protocol + ("" if len(domains) == 1 else f", eval seed {eval_seed}")
+        if len(grids_of[(protocol, eval_seed)]) > 1:
+            g0 = json.loads(grid)
+            name += f", {g0['single_task']} per task" if g0.get("single_task") else f", {g0.get('repeats')} repeats"
+        names = [g for (p, g) in groups if dom_of[(p, g)] == dom]
         ref = index.get("reference") if index.get("reference") in names else names[0]
         if ref != index.get("reference"):
-            others.append(f"evaluation seed {eval_seed} ({protocol}): Δ to {ref}")
-        runs = {g: [seed_report.load_run(str(ROOT / e["summary"])) for e in groups[(protocol, g)]] for g in names}
+            others.append(f"evaluation seed {eval_seed} ({name.replace(f', eval seed {eval_seed}', '')}): Δ to {ref}")
+        runs = {g: runs_of[(protocol, g)] for g in names}
         seed_report.check_compatible([r for g in names for r in runs[g]])
         for g in names:
             seed_report.check_distinct(g, runs[g])
@@ -225,7 +235,7 @@ def seeds_table(index: dict) -> str:
             st = m["single_task"]
             rows.append("| " + " | ".join([
                 g + (" [oracle]" if any(e["oracle"] for e in es) else ""),
-                protocol + ("" if len(domains) == 1 else f", eval seed {eval_seed}"),
+                name,
                 f"{len(es)} ({', '.join('?' if s is None else str(s) for s in seeds)})",
                 seed_report.fmt(m["steerability"]["mean"], m["steerability"]["se"]),
                 "reference" if g == ref else (seed_report.fmt(ds["mean"], ds["se"], "+") if ds else "—"),
@@ -233,8 +243,8 @@ def seeds_table(index: dict) -> str:
                                               if dc["cells"] else "—"),
                 seed_report.fmt(st["mean"], st["se"]) if st else "—"]) + " |")
     if others:
-        rows += ["", "Δ is paired on the same layouts, so groups on another evaluation seed are compared with that "
-                 "seed's own reference: " + "; ".join(others) + "."]
+        rows += ["", "Δ is paired on the same layouts and grid, so groups on another evaluation seed or grid are "
+                 "compared with that one's own reference: " + "; ".join(others) + "."]
     return "\n".join(rows) + "\n"
 
 
