@@ -18,7 +18,8 @@ from simbus import (ACTION, EVENT, IMAGE_PREFIX, INSTRUCTION, INSTRUCTION2, OBS,
                     SIM_CMD, SIM_INFO, Bus)
 
 N_BYTE_LEVEL, N_WELL_FORMED = 20_000, 3_000
-RATE_PER_S = 2000          # hostile messages per second (a flood, but below what drops real packets)
+RATE_PER_S = 2000          # hostile messages per second at least (a flood, but below what drops real packets)
+MAX_RATE_PER_S = 8000      # at most: a fast machine's evaluation is short, so the flood is sped up to fit in it
 GRID = ["--sources", "3,9", "--targets", "3,9", "--switch-steps", "0:60:20", "--repeats", "3",
         "--discover-s", "1.5", "--sims", "fuzz-target"]
 CHANNELS = [OBS, ACTION, INSTRUCTION, INSTRUCTION2, SIM_CMD, SIM_INFO, EVENT, SAMPLE_REQUEST, SAMPLE_REPLY,
@@ -74,7 +75,12 @@ def test_hostile_flood_changes_nothing(tmp_path):
             cap = threading.Event()
             t = threading.Thread(target=lambda: [bus.lc.handle_timeout(50) for _ in iter(cap.is_set, True)])
             t.start()
+            t_ref = time.monotonic()
             reference, ref_rss, _ = evaluate(url, tmp_path / "ref")
+            ref_s = time.monotonic() - t_ref
+            # the whole flood must fit well inside the evaluation (which is no faster under the flood)
+            rate = max(RATE_PER_S, 1.5 * (N_BYTE_LEVEL + N_WELL_FORMED) / ref_s)
+            assert rate <= MAX_RATE_PER_S, f"the reference evaluation took {ref_s:.1f} s: too short for the flood"
             cap.set()
             t.join()
             for sub in subs:
@@ -97,7 +103,7 @@ def test_hostile_flood_changes_nothing(tmp_path):
                     bus.lc.publish(ch, data)
                     sent[kind] += 1
                     if n % 50 == 0:
-                        time.sleep(max(0.0, t0 + n / RATE_PER_S - time.monotonic()))
+                        time.sleep(max(0.0, t0 + n / rate - time.monotonic()))
 
             f = threading.Thread(target=flood, daemon=True)
             f.start()
