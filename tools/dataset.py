@@ -170,6 +170,29 @@ def _keep_images(arrays: dict, out: dict, keep: np.ndarray) -> None:
 
 
 # ---------------------------------------------------------------------------- filters
+def _take(arrays: dict[str, np.ndarray], frames: np.ndarray, episodes: np.ndarray | None) -> dict[str, np.ndarray]:
+    """The frames where `frames` holds and, if `episodes` is given, the episodes where it holds (else all
+    per-episode rows as they are). Arrays named episode_* / final_* are per episode, the rest per frame."""
+    n_frames = len(arrays["step"])
+    out = {}
+    _keep_images(arrays, out, frames)
+    for name, a in arrays.items():
+        if name in out:
+            continue
+        if name.startswith(("episode_", "final_")):
+            if episodes is None:
+                out[name] = a.copy()
+            elif len(a) != len(episodes):
+                raise ValueError(f"array {name!r} has {len(a)} rows, not one per episode ({len(episodes)})")
+            else:
+                out[name] = a[episodes]
+        elif len(a) != n_frames:
+            raise ValueError(f"array {name!r} has {len(a)} rows, not one per frame ({n_frames})")
+        else:
+            out[name] = a[frames]
+    return out
+
+
 def keep_frames(arrays: dict[str, np.ndarray], keep: np.ndarray) -> dict[str, np.ndarray]:
     """A copy with the frames where `keep` (one bool per frame) holds; every episode must keep at
     least one. Arrays named episode_* / final_* are per episode (copied), the rest per frame;
@@ -178,17 +201,7 @@ def keep_frames(arrays: dict[str, np.ndarray], keep: np.ndarray) -> dict[str, np
     starts = arrays["episode_frame_start"].astype(np.int64)
     if keep.shape != (n_frames,):
         raise ValueError(f"keep mask of shape {keep.shape} for {n_frames} frames")
-    out = {}
-    _keep_images(arrays, out, keep)
-    for name, a in arrays.items():
-        if name in out:
-            continue
-        if name.startswith(("episode_", "final_")):
-            out[name] = a.copy()
-        elif len(a) != n_frames:
-            raise ValueError(f"array {name!r} has {len(a)} rows, not one per frame ({n_frames})")
-        else:
-            out[name] = a[keep]
+    out = _take(arrays, keep, None)
     counts = np.add.reduceat(keep.astype(np.int64), starts) if len(starts) else starts
     if (counts == 0).any():
         raise ValueError("an episode would keep no frame")
@@ -228,19 +241,7 @@ def keep_episodes(arrays: dict[str, np.ndarray], meta: dict, keep: np.ndarray) -
     frames = np.repeat(keep, counts)
     if len(frames) != n_frames:
         raise ValueError(f"episode_frame_count sums to {len(frames)}, not the {n_frames} frames")
-    out = {}
-    _keep_images(arrays, out, frames)
-    for name, a in arrays.items():
-        if name in out:
-            continue
-        if name.startswith(("episode_", "final_")):
-            if len(a) != n_ep:
-                raise ValueError(f"array {name!r} has {len(a)} rows, not one per episode ({n_ep})")
-            out[name] = a[keep]
-        elif len(a) != n_frames:
-            raise ValueError(f"array {name!r} has {len(a)} rows, not one per frame ({n_frames})")
-        else:
-            out[name] = a[frames]
+    out = _take(arrays, frames, keep)
     kept = counts[keep]
     out["episode_frame_start"] = (np.cumsum(kept) - kept).astype(arrays["episode_frame_start"].dtype)
     if "episode" in arrays:

@@ -32,6 +32,7 @@ import json
 import os
 import sys
 import tempfile
+from collections import Counter
 from pathlib import Path
 
 import zstandard
@@ -209,18 +210,19 @@ def seeds_table(index: dict) -> str:
     dom_of = {key: (key[0], g[0].get("eval_seed"), json.dumps(grid_of[key], sort_keys=True))
               for key, g in groups.items()}
     domains = list(dict.fromkeys(dom_of.values()))
-    grids_of = {(p, s): [d for d in domains if d[:2] == (p, s)] for p, s, _ in domains}
+    grids_per_seed = Counter(d[:2] for d in domains)
     others = []
     for dom in domains:
         protocol, eval_seed, grid = dom
-        name = protocol + ("" if len(domains) == 1 else f", eval seed {eval_seed}")
-        if len(grids_of[(protocol, eval_seed)]) > 1:
+        where = protocol          # the protocol, and the grid when several share this evaluation seed
+        if grids_per_seed[(protocol, eval_seed)] > 1:
             g0 = json.loads(grid)
-            name += f", {g0['single_task']} per task" if g0.get("single_task") else f", {g0.get('repeats')} repeats"
+            where += f", {g0['single_task']} per task" if g0.get("single_task") else f", {g0.get('repeats')} repeats"
+        name = where if len(domains) == 1 else where.replace(protocol, f"{protocol}, eval seed {eval_seed}", 1)
         names = [g for (p, g) in groups if dom_of[(p, g)] == dom]
         ref = index.get("reference") if index.get("reference") in names else names[0]
         if ref != index.get("reference"):
-            others.append(f"evaluation seed {eval_seed} ({name.replace(f', eval seed {eval_seed}', '')}): Δ to {ref}")
+            others.append(f"evaluation seed {eval_seed} ({where}): Δ to {ref}")
         runs = {g: runs_of[(protocol, g)] for g in names}
         seed_report.check_compatible([r for g in names for r in runs[g]])
         for g in names:
