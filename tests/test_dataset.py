@@ -320,6 +320,38 @@ def test_split_step_start_writes_whole_episodes_per_start_step(tmp_path):
     assert res.returncode != 0 and res.stderr.strip().startswith("error:")
 
 
+def test_fastest_keeps_each_tasks_shorter_episodes_whole(tmp_path):
+    # five episodes: (first-frame task, last-frame task, frames); the last frame's task decides
+    eps = [(0, 1, 2), (0, 1, 6), (1, 1, 4), (2, 2, 3), (2, 2, 9)]
+    counts = np.array([n for *_, n in eps], np.int32)
+    task = np.concatenate([np.r_[np.full(n - 1, a), b] for a, b, n in eps]).astype(np.int32)
+    arrays = {"task_id": task, "step": np.concatenate([np.arange(n) for *_, n in eps]).astype(np.int32),
+              "episode": np.repeat(np.arange(5), counts).astype(np.int32),
+              "action": np.repeat(np.arange(5.0), counts)[:, None] * np.ones(7),
+              "episode_frame_start": (np.cumsum(counts) - counts).astype(np.int64), "episode_frame_count": counts,
+              "episode_step_start": np.zeros(5, np.int32), "episode_id": np.arange(10, 15, dtype=np.int64)}
+    meta = {"format": dataset.FORMAT, "format_version": 1, "episode_files": list("abcde"),
+            "counts": {"episodes": 5, "frames": int(counts.sum())}}
+    out, m = dataset.fastest(arrays, meta)          # task 1: lengths 2, 6, 4 -> median 4; task 2: 3, 9 -> 6
+    assert out["episode_id"].tolist() == [10, 12, 13] and out["episode_frame_count"].tolist() == [2, 4, 3]
+    assert out["episode_frame_start"].tolist() == [0, 2, 6] and out["action"][:, 0].tolist() == [0] * 2 + [2] * 4 + [3] * 3
+    assert m["episode_files"] == ["a", "c", "d"] and m["counts"] == {"episodes": 3, "frames": 9}
+    assert m["filters"] == [{"fastest_quantile_per_task": 0.5, "episodes_in": 5, "episodes_out": 3}]
+    assert dataset.fastest(arrays, meta, 1.0)[0]["episode_id"].tolist() == [10, 11, 12, 13, 14]
+    assert dataset.fastest(arrays, meta, 0.0)[0]["episode_id"].tolist() == [10, 13]   # each task's shortest
+    src, dst = tmp_path / "in.rsd.zst", tmp_path / "fast.rsd.zst"
+    dataset.save(str(src), arrays, meta)
+    run = lambda *a: subprocess.run([sys.executable, str(ROOT / "tools" / "dataset.py"), str(src), *a],
+                                    capture_output=True, text=True)
+    res = run("--fastest", str(dst))
+    assert res.returncode == 0 and "episodes\t3" in res.stdout, res.stderr
+    back, bm = dataset.load(str(dst))
+    assert back["episode_id"].tolist() == [10, 12, 13] and len(bm["filters"][0]["input_sha256"]) == 64
+    for bad in (["--fastest", str(dst), "--quantile", "1.5"], ["--fastest", str(dst), "--from-switch", str(dst)]):
+        res = run(*bad)
+        assert res.returncode != 0 and res.stderr.strip().startswith("error:") and len(res.stderr.strip().splitlines()) == 1
+
+
 # ---------------------------------------------------------------------------- camera frames (format 2)
 def with_images(events, drop_step=None):
     """events plus, after each observation, its agentview JPEG frame (none for step drop_step)."""

@@ -4,6 +4,7 @@
     .venv/bin/python -c 'import dataset; a, m = dataset.load("runs/demos.rsd.zst"); print(a["action"].shape)'
     .venv/bin/python tools/dataset.py runs/srbc/round-00/srbc.rsd.zst --from-switch runs/srbc_after.rsd.zst
     .venv/bin/python tools/dataset.py runs/srbc_after.rsd.zst --split-step-start runs/srbc_by_k   # kNNN.rsd.zst per switch step
+    .venv/bin/python tools/dataset.py runs/srbc_after.rsd.zst --fastest runs/srbc_fast.rsd.zst    # each target's faster half
 
 A dataset file is one zstd frame (python `zstandard`, level LEVEL) holding an uncompressed
 zip: one `NAME.npy` member per array (numpy's own .npy format, like an .npz) and one
@@ -268,20 +269,40 @@ def split_by_step_start(arrays: dict[str, np.ndarray], meta: dict) -> dict[int, 
     return parts
 
 
+def fastest(arrays: dict[str, np.ndarray], meta: dict, quantile: float = 0.5) -> tuple[dict, dict]:
+    """The episodes no longer (in frames) than the `quantile` of the episodes of their task, whole; an
+    episode's task is its last frame's (an SRBC set: the switch's target), so each target keeps its fastest."""
+    counts = arrays["episode_frame_count"].astype(np.int64)
+    task = arrays["task_id"][arrays["episode_frame_start"].astype(np.int64) + counts - 1]
+    keep = np.zeros(len(counts), bool)
+    for t in np.unique(task):
+        of_t = task == t
+        keep |= of_t & (counts <= np.quantile(counts[of_t], quantile))
+    out, m = keep_episodes(arrays, meta, keep)
+    m["filters"] = list(meta.get("filters", [])) + [{"fastest_quantile_per_task": float(quantile),
+                                                     "episodes_in": len(keep), "episodes_out": int(keep.sum())}]
+    return out, m
+
+
 # ---------------------------------------------------------------------------- summary
 @dataclass
 class Args:
     path: str = ""          # dataset file to summarise (or filter)
     from_switch: str = ""   # write a copy with only each episode's frames from its last instruction change on
     split_step_start: str = ""  # write DIR/kNNN.rsd.zst: one dataset per episode start step NNN (whole episodes)
+    fastest: str = ""       # write a copy with each task's episodes no longer than its --quantile (in frames)
+    quantile: float = 0.5   # the --fastest quantile of episode length, per task (0.5: each task's faster half)
 
     def check(self) -> None:
         import cli
         cli.in_file("path", self.path)
         if self.from_switch:
             cli.out_file("--from-switch", self.from_switch)
-        if self.from_switch and self.split_step_start:
-            raise cli.UserError("--from-switch and --split-step-start: one at a time")
+        if self.fastest:
+            cli.out_file("--fastest", self.fastest)
+        cli.in_range("--quantile", self.quantile, 0.0, 1.0)
+        if sum(map(bool, (self.from_switch, self.split_step_start, self.fastest))) > 1:
+            raise cli.UserError("--from-switch, --split-step-start and --fastest: one at a time")
 
 
 def summary(arrays: dict[str, np.ndarray], meta: dict) -> list[str]:
@@ -321,6 +342,13 @@ def main(args: Args) -> int:
             raise SystemExit(f"error: {args.path}: cannot filter: {e}") from None
         meta["filters"][-1]["input_sha256"] = hashlib.sha256(data).hexdigest()
         save(args.from_switch, arrays, meta)
+    if args.fastest:
+        try:
+            arrays, meta = fastest(arrays, meta, args.quantile)
+        except (KeyError, ValueError, IndexError) as e:
+            raise SystemExit(f"error: {args.path}: cannot filter: {e}") from None
+        meta["filters"][-1]["input_sha256"] = hashlib.sha256(data).hexdigest()
+        save(args.fastest, arrays, meta)
     print("\n".join(summary(arrays, meta)))
     if args.split_step_start:
         try:
@@ -347,4 +375,9 @@ if __name__ == "__main__":
     p.add_argument("--split-step-start", default="", metavar="DIR",
                    help="write DIR/kNNN.rsd.zst: the episodes starting at step NNN, one file per start step "
                    "(an SRBC set after --from-switch: one per switch step; default: none)")
+    p.add_argument("--fastest", default="", metavar="OUT",
+                   help="write OUT: per task (an episode's last frame's), the episodes no longer than the task's "
+                   "--quantile of episode length in frames (default: none)")
+    p.add_argument("--quantile", type=float, default=0.5,
+                   help="the --fastest quantile, per task (default: 0.5, each task's faster half)")
     sys.exit(main(cli.check_args(Args(**vars(p.parse_args())))))

@@ -91,8 +91,10 @@ PRESETS = {
                   srbc_prefix="keep"),   # the paper's weights and labels; the expert never needs a give-up
     "quick": QUICK,
     # the bundled base's demos and steps; base and SRBC on the full protocol (20,000 rollouts each), the
-    # side checkpoints (SteerGen, CAST-style, random subset) on the full grid with 2 repeats: <= 4 h here
-    "full": dict(QUICK, per_task=50, base_steps=48000, ft_steps=8000, srbc_steps=4000, eval_quick=0,
+    # side checkpoints (SteerGen, CAST-style, random subset) on the full grid with 2 repeats: <= 4 h here;
+    # SteerGen fine-tuned 24,000 steps, until more steps no longer help: SRBC adds only on a converged
+    # SteerGen (docs/results/srbc_converged.md; 8,000 + 16,000 steps there)
+    "full": dict(QUICK, per_task=50, base_steps=48000, ft_steps=24000, srbc_steps=4000, eval_quick=0,
                  eval_sources="all", eval_repeats=10, side_repeats=2, states_per_task=5, cmi_steps="0:50:5",
                  sg_stride=1, sg_random=1, srbc_max_rollouts=8000,
                  extra_demos="push_plate_to_front_of_stove:250:500:0,open_top_drawer_put_bowl_inside:50:500:2"),
