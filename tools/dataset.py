@@ -335,20 +335,15 @@ def main(args: Args) -> int:
         arrays, meta = decode(data)
     except (OSError, ValueError) as e:
         raise SystemExit(f"error: {args.path}: {e}") from None
-    if args.from_switch:
+    out = args.from_switch or args.fastest          # one filter at a time (Args.check)
+    digest = hashlib.sha256(data).hexdigest() if out or args.split_step_start else ""   # recorded by each copy
+    if out:
         try:
-            arrays, meta = from_switch(arrays, meta)
-        except (KeyError, ValueError) as e:
-            raise SystemExit(f"error: {args.path}: cannot filter: {e}") from None
-        meta["filters"][-1]["input_sha256"] = hashlib.sha256(data).hexdigest()
-        save(args.from_switch, arrays, meta)
-    if args.fastest:
-        try:
-            arrays, meta = fastest(arrays, meta, args.quantile)
+            arrays, meta = from_switch(arrays, meta) if args.from_switch else fastest(arrays, meta, args.quantile)
         except (KeyError, ValueError, IndexError) as e:
             raise SystemExit(f"error: {args.path}: cannot filter: {e}") from None
-        meta["filters"][-1]["input_sha256"] = hashlib.sha256(data).hexdigest()
-        save(args.fastest, arrays, meta)
+        meta["filters"][-1]["input_sha256"] = digest
+        save(out, arrays, meta)
     print("\n".join(summary(arrays, meta)))
     if args.split_step_start:
         try:
@@ -357,7 +352,7 @@ def main(args: Args) -> int:
             raise SystemExit(f"error: {args.path}: cannot split: {e}") from None
         Path(args.split_step_start).mkdir(parents=True, exist_ok=True)
         for k, (a, m) in parts.items():
-            m["filters"][-1]["input_sha256"] = hashlib.sha256(data).hexdigest()
+            m["filters"][-1]["input_sha256"] = digest
             path = str(Path(args.split_step_start) / f"k{k:03d}{SUFFIX}")
             save(path, a, m)
             print(f"split\t{k}\t{path}\t{len(a['episode_id'])} episodes\t{len(a['step'])} frames")
