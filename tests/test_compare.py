@@ -86,6 +86,12 @@ def test_oracle_label_and_overlay_figure(tmp_path, capsys):
     (tmp_path / "child").mkdir()
     (tmp_path / "child" / "config.json").write_text(json.dumps({"info": {"init": {"path": str(tmp_path / "root")}}}))
     assert steer_scores.oracle_of(str(tmp_path / "child")) == "simulator state"
+    # a copy of SteerGen's bridges under another name (dataset.py --split-task) is still simulator state
+    import dataset
+    dataset.save(str(tmp_path / "t00.rsd.zst"), {"step": np.zeros(1, np.int32)}, {"options": {"source": "steergen"}})
+    (tmp_path / "split").mkdir()
+    (tmp_path / "split" / "config.json").write_text(json.dumps({"info": {"datasets": [{"path": str(tmp_path / "t00.rsd.zst")}]}}))
+    assert steer_scores.oracle_of(str(tmp_path / "split")) == "simulator state"
     a, _ = _summary(lambda i, j, k: i == j)
     b, _ = _summary(lambda i, j, k: k == 0 or i != j)
     for n, s in (("a", a), ("b", b)):

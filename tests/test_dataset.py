@@ -352,6 +352,40 @@ def test_fastest_keeps_each_tasks_shorter_episodes_whole(tmp_path):
         assert res.returncode != 0 and res.stderr.strip().startswith("error:") and len(res.stderr.strip().splitlines()) == 1
 
 
+def test_split_task_writes_each_targets_episodes_whole(tmp_path):
+    # four episodes: (first-frame task, last-frame task, frames); a bridge is its target's (the last frame's)
+    eps = [(0, 2, 3), (1, 1, 2), (0, 2, 4), (1, 0, 2)]
+    counts = np.array([n for *_, n in eps], np.int32)
+    task = np.concatenate([np.r_[np.full(n - 1, a), b] for a, b, n in eps]).astype(np.int32)
+    arrays = {"task_id": task, "step": np.concatenate([np.arange(n) for *_, n in eps]).astype(np.int32),
+              "episode": np.repeat(np.arange(4), counts).astype(np.int32),
+              "action": np.repeat(np.arange(4.0), counts)[:, None] * np.ones(7),
+              "episode_frame_start": (np.cumsum(counts) - counts).astype(np.int64), "episode_frame_count": counts,
+              "episode_step_start": np.zeros(4, np.int32), "episode_id": np.arange(20, 24, dtype=np.int64)}
+    meta = {"format": dataset.FORMAT, "format_version": 1, "episode_files": list("abcd"),
+            "counts": {"episodes": 4, "frames": int(counts.sum())}}
+    assert dataset.episode_task(arrays).tolist() == [2, 1, 2, 0]
+    parts = dataset.split_by_task(arrays, meta)
+    assert sorted(parts) == [0, 1, 2]
+    a, m = parts[2]                                   # episodes 0 and 2, whole (their first frames are task 0)
+    assert a["episode_id"].tolist() == [20, 22] and a["task_id"].tolist() == [0, 0, 2, 0, 0, 0, 2]
+    assert a["episode"].tolist() == [0] * 3 + [1] * 4 and a["episode_frame_start"].tolist() == [0, 3]
+    assert m["episode_files"] == ["a", "c"] and m["filters"] == [{"episode_task_id": 2, "episodes_in": 4,
+                                                                  "episodes_out": 2}]
+    src = tmp_path / "in.rsd.zst"
+    dataset.save(str(src), arrays, meta)
+    run = lambda *a: subprocess.run([sys.executable, str(ROOT / "tools" / "dataset.py"), str(src), *a],
+                                    capture_output=True, text=True)
+    res = run("--split-task", str(tmp_path / "by_task"))
+    assert res.returncode == 0, res.stderr
+    rows = [ln.split("\t") for ln in res.stdout.splitlines() if ln.startswith("split")]
+    assert [r[1] for r in rows] == ["0", "1", "2"] and sum(int(r[4].split()[0]) for r in rows) == int(counts.sum())
+    back, bm = dataset.load(str(tmp_path / "by_task" / "t01.rsd.zst"))
+    assert back["episode_id"].tolist() == [21] and len(bm["filters"][0]["input_sha256"]) == 64
+    res = run("--split-task", str(tmp_path / "x"), "--split-step-start", str(tmp_path / "y"))
+    assert res.returncode != 0 and res.stderr.strip().startswith("error:") and len(res.stderr.strip().splitlines()) == 1
+
+
 # ---------------------------------------------------------------------------- camera frames (format 2)
 def with_images(events, drop_step=None):
     """events plus, after each observation, its agentview JPEG frame (none for step drop_step)."""

@@ -5,6 +5,7 @@
     .venv/bin/python tools/dataset.py runs/srbc/round-00/srbc.rsd.zst --from-switch runs/srbc_after.rsd.zst
     .venv/bin/python tools/dataset.py runs/srbc_after.rsd.zst --split-step-start runs/srbc_by_k   # kNNN.rsd.zst per switch step
     .venv/bin/python tools/dataset.py runs/srbc_after.rsd.zst --fastest runs/srbc_fast.rsd.zst    # each target's faster half
+    .venv/bin/python tools/dataset.py data/steergen_follow_v4/steergen.rsd.zst --split-task runs/bridges_by_task  # tNN.rsd.zst per target
 
 A dataset file is one zstd frame (python `zstandard`, level LEVEL) holding an uncompressed
 zip: one `NAME.npy` member per array (numpy's own .npy format, like an .npz) and one
@@ -255,25 +256,41 @@ def keep_episodes(arrays: dict[str, np.ndarray], meta: dict, keep: np.ndarray) -
     return out, m
 
 
+def _split(arrays: dict[str, np.ndarray], meta: dict, value: np.ndarray, name: str) -> dict[int, tuple[dict, dict]]:
+    """One dataset per distinct per-episode `value`, each its episodes whole; the filter recorded as `name`."""
+    parts = {}
+    for v in sorted(set(value.tolist())):
+        keep = value == v
+        out, m = keep_episodes(arrays, meta, keep)
+        m["filters"] = list(meta.get("filters", [])) + [{name: int(v), "episodes_in": len(keep),
+                                                         "episodes_out": int(keep.sum())}]
+        parts[int(v)] = (out, m)
+    return parts
+
+
 def split_by_step_start(arrays: dict[str, np.ndarray], meta: dict) -> dict[int, tuple[dict, dict]]:
     """One dataset per episode_step_start value (an SRBC set after --from-switch: one per switch step k),
     each its episodes whole, so they can be co-trained at different weights (train_bc --data A:w,B:v)."""
-    step_start = arrays["episode_step_start"]
-    parts = {}
-    for k in sorted(set(step_start.tolist())):
-        keep = step_start == k
-        out, m = keep_episodes(arrays, meta, keep)
-        m["filters"] = list(meta.get("filters", [])) + [{"episode_step_start": int(k), "episodes_in": len(keep),
-                                                         "episodes_out": int(keep.sum())}]
-        parts[int(k)] = (out, m)
-    return parts
+    return _split(arrays, meta, arrays["episode_step_start"], "episode_step_start")
+
+
+def episode_task(arrays: dict[str, np.ndarray]) -> np.ndarray:
+    """Each episode's task id: its last frame's (a bridge or an SRBC episode: the switch's target)."""
+    counts = arrays["episode_frame_count"].astype(np.int64)
+    return arrays["task_id"][arrays["episode_frame_start"].astype(np.int64) + counts - 1]
+
+
+def split_by_task(arrays: dict[str, np.ndarray], meta: dict) -> dict[int, tuple[dict, dict]]:
+    """One dataset per episode task id (episode_task), each its episodes whole, so that one target's
+    bridges can be co-trained at another weight, or left out (train_bc --data A:w,B:v)."""
+    return _split(arrays, meta, episode_task(arrays), "episode_task_id")
 
 
 def fastest(arrays: dict[str, np.ndarray], meta: dict, quantile: float = 0.5) -> tuple[dict, dict]:
     """The episodes no longer (in frames) than the `quantile` of the episodes of their task, whole; an
     episode's task is its last frame's (an SRBC set: the switch's target), so each target keeps its fastest."""
     counts = arrays["episode_frame_count"].astype(np.int64)
-    task = arrays["task_id"][arrays["episode_frame_start"].astype(np.int64) + counts - 1]
+    task = episode_task(arrays)
     keep = np.zeros(len(counts), bool)
     for t in np.unique(task):
         of_t = task == t
@@ -290,6 +307,7 @@ class Args:
     path: str = ""          # dataset file to summarise (or filter)
     from_switch: str = ""   # write a copy with only each episode's frames from its last instruction change on
     split_step_start: str = ""  # write DIR/kNNN.rsd.zst: one dataset per episode start step NNN (whole episodes)
+    split_task: str = ""    # write DIR/tNN.rsd.zst: one dataset per episode task id NN (its last frame's; whole episodes)
     fastest: str = ""       # write a copy with each task's episodes no longer than its --quantile (in frames)
     quantile: float = 0.5   # the --fastest quantile of episode length, per task (0.5: each task's faster half)
 
@@ -301,8 +319,8 @@ class Args:
         if self.fastest:
             cli.out_file("--fastest", self.fastest)
         cli.in_range("--quantile", self.quantile, 0.0, 1.0)
-        if sum(map(bool, (self.from_switch, self.split_step_start, self.fastest))) > 1:
-            raise cli.UserError("--from-switch, --split-step-start and --fastest: one at a time")
+        if sum(map(bool, (self.from_switch, self.split_step_start, self.split_task, self.fastest))) > 1:
+            raise cli.UserError("--from-switch, --split-step-start, --split-task and --fastest: one at a time")
 
 
 def summary(arrays: dict[str, np.ndarray], meta: dict) -> list[str]:
@@ -336,7 +354,8 @@ def main(args: Args) -> int:
     except (OSError, ValueError) as e:
         raise SystemExit(f"error: {args.path}: {e}") from None
     out = args.from_switch or args.fastest          # one filter at a time (Args.check)
-    digest = hashlib.sha256(data).hexdigest() if out or args.split_step_start else ""   # recorded by each copy
+    split = args.split_step_start or args.split_task
+    digest = hashlib.sha256(data).hexdigest() if out or split else ""   # recorded by each copy
     if out:
         try:
             arrays, meta = from_switch(arrays, meta) if args.from_switch else fastest(arrays, meta, args.quantile)
@@ -345,15 +364,16 @@ def main(args: Args) -> int:
         meta["filters"][-1]["input_sha256"] = digest
         save(out, arrays, meta)
     print("\n".join(summary(arrays, meta)))
-    if args.split_step_start:
+    if split:
+        by, name = (split_by_step_start, "k{:03d}") if args.split_step_start else (split_by_task, "t{:02d}")
         try:
-            parts = split_by_step_start(arrays, meta)
-        except (KeyError, ValueError) as e:
+            parts = by(arrays, meta)
+        except (KeyError, ValueError, IndexError) as e:
             raise SystemExit(f"error: {args.path}: cannot split: {e}") from None
-        Path(args.split_step_start).mkdir(parents=True, exist_ok=True)
+        Path(split).mkdir(parents=True, exist_ok=True)
         for k, (a, m) in parts.items():
             m["filters"][-1]["input_sha256"] = digest
-            path = str(Path(args.split_step_start) / f"k{k:03d}{SUFFIX}")
+            path = str(Path(split) / (name.format(k) + SUFFIX))
             save(path, a, m)
             print(f"split\t{k}\t{path}\t{len(a['episode_id'])} episodes\t{len(a['step'])} frames")
     return 0
@@ -370,6 +390,9 @@ if __name__ == "__main__":
     p.add_argument("--split-step-start", default="", metavar="DIR",
                    help="write DIR/kNNN.rsd.zst: the episodes starting at step NNN, one file per start step "
                    "(an SRBC set after --from-switch: one per switch step; default: none)")
+    p.add_argument("--split-task", default="", metavar="DIR",
+                   help="write DIR/tNN.rsd.zst: the episodes of task id NN (an episode's last frame's: a bridge's "
+                   "or SRBC episode's target), one file per task (default: none)")
     p.add_argument("--fastest", default="", metavar="OUT",
                    help="write OUT: per task (an episode's last frame's), the episodes no longer than the task's "
                    "--quantile of episode length in frames (default: none)")

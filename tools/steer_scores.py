@@ -274,6 +274,7 @@ def oracle_of(checkpoint: str, _seen: set | None = None) -> str:
     for o in (info.get("oracle"), (info.get("train") or {}).get("oracle")):
         if o:
             return o if isinstance(o, str) else "oracle"
+    state = False                   # an expert in any training set outranks simulator state
     for d in info.get("datasets") or []:
         path = str(d.get("path", ""))
         if any(r in path for r in EXPERT_RUNS):
@@ -285,7 +286,8 @@ def oracle_of(checkpoint: str, _seen: set | None = None) -> str:
             return "scripted expert after the switch"
         if (meta or {}).get("oracle"):
             return str(meta["oracle"])
-    if any(r in str(d.get("path", "")) for d in info.get("datasets") or [] for r in STATE_RUNS):
+        state = state or ((meta or {}).get("options") or {}).get("source") == "steergen"   # bridges, or a copy
+    if state or any(r in str(d.get("path", "")) for d in info.get("datasets") or [] for r in STATE_RUNS):
         return "simulator state"
     init = (info.get("init") or {}).get("path") or (info.get("train") or {}).get("init")
     if init:
