@@ -320,18 +320,27 @@ def test_split_step_start_writes_whole_episodes_per_start_step(tmp_path):
     assert res.returncode != 0 and res.stderr.strip().startswith("error:")
 
 
-def test_fastest_keeps_each_tasks_shorter_episodes_whole(tmp_path):
-    # five episodes: (first-frame task, last-frame task, frames); the last frame's task decides
-    eps = [(0, 1, 2), (0, 1, 6), (1, 1, 4), (2, 2, 3), (2, 2, 9)]
+def task_episodes(eps, first_id):
+    """A dataset of episodes (first-frame task, last-frame task, frames): every frame but the last under the
+    first task, actions = the episode's index, ids from first_id, files a, b, c, ..."""
+    n_ep = len(eps)
     counts = np.array([n for *_, n in eps], np.int32)
     task = np.concatenate([np.r_[np.full(n - 1, a), b] for a, b, n in eps]).astype(np.int32)
     arrays = {"task_id": task, "step": np.concatenate([np.arange(n) for *_, n in eps]).astype(np.int32),
-              "episode": np.repeat(np.arange(5), counts).astype(np.int32),
-              "action": np.repeat(np.arange(5.0), counts)[:, None] * np.ones(7),
+              "episode": np.repeat(np.arange(n_ep), counts).astype(np.int32),
+              "action": np.repeat(np.arange(float(n_ep)), counts)[:, None] * np.ones(7),
               "episode_frame_start": (np.cumsum(counts) - counts).astype(np.int64), "episode_frame_count": counts,
-              "episode_step_start": np.zeros(5, np.int32), "episode_id": np.arange(10, 15, dtype=np.int64)}
-    meta = {"format": dataset.FORMAT, "format_version": 1, "episode_files": list("abcde"),
-            "counts": {"episodes": 5, "frames": int(counts.sum())}}
+              "episode_step_start": np.zeros(n_ep, np.int32),
+              "episode_id": np.arange(first_id, first_id + n_ep, dtype=np.int64)}
+    meta = {"format": dataset.FORMAT, "format_version": 1, "episode_files": list("abcdefgh"[:n_ep]),
+            "counts": {"episodes": n_ep, "frames": int(counts.sum())}}
+    return arrays, meta
+
+
+def test_fastest_keeps_each_tasks_shorter_episodes_whole(tmp_path):
+    # five episodes: (first-frame task, last-frame task, frames); the last frame's task decides
+    arrays, meta = task_episodes([(0, 1, 2), (0, 1, 6), (1, 1, 4), (2, 2, 3), (2, 2, 9)], first_id=10)
+    counts = arrays["episode_frame_count"]
     out, m = dataset.fastest(arrays, meta)          # task 1: lengths 2, 6, 4 -> median 4; task 2: 3, 9 -> 6
     assert out["episode_id"].tolist() == [10, 12, 13] and out["episode_frame_count"].tolist() == [2, 4, 3]
     assert out["episode_frame_start"].tolist() == [0, 2, 6] and out["action"][:, 0].tolist() == [0] * 2 + [2] * 4 + [3] * 3
@@ -354,16 +363,8 @@ def test_fastest_keeps_each_tasks_shorter_episodes_whole(tmp_path):
 
 def test_split_task_writes_each_targets_episodes_whole(tmp_path):
     # four episodes: (first-frame task, last-frame task, frames); a bridge is its target's (the last frame's)
-    eps = [(0, 2, 3), (1, 1, 2), (0, 2, 4), (1, 0, 2)]
-    counts = np.array([n for *_, n in eps], np.int32)
-    task = np.concatenate([np.r_[np.full(n - 1, a), b] for a, b, n in eps]).astype(np.int32)
-    arrays = {"task_id": task, "step": np.concatenate([np.arange(n) for *_, n in eps]).astype(np.int32),
-              "episode": np.repeat(np.arange(4), counts).astype(np.int32),
-              "action": np.repeat(np.arange(4.0), counts)[:, None] * np.ones(7),
-              "episode_frame_start": (np.cumsum(counts) - counts).astype(np.int64), "episode_frame_count": counts,
-              "episode_step_start": np.zeros(4, np.int32), "episode_id": np.arange(20, 24, dtype=np.int64)}
-    meta = {"format": dataset.FORMAT, "format_version": 1, "episode_files": list("abcd"),
-            "counts": {"episodes": 4, "frames": int(counts.sum())}}
+    arrays, meta = task_episodes([(0, 2, 3), (1, 1, 2), (0, 2, 4), (1, 0, 2)], first_id=20)
+    counts = arrays["episode_frame_count"]
     assert dataset.episode_task(arrays).tolist() == [2, 1, 2, 0]
     parts = dataset.split_by_task(arrays, meta)
     assert sorted(parts) == [0, 1, 2]

@@ -286,8 +286,9 @@ def oracle_of(checkpoint: str, _seen: set | None = None) -> str:
             return "scripted expert after the switch"
         if (meta or {}).get("oracle"):
             return str(meta["oracle"])
-        state = state or ((meta or {}).get("options") or {}).get("source") == "steergen"   # bridges, or a copy
-    if state or any(r in str(d.get("path", "")) for d in info.get("datasets") or [] for r in STATE_RUNS):
+        state = (state or any(r in path for r in STATE_RUNS)                     # bridges by name,
+                 or ((meta or {}).get("options") or {}).get("source") == "steergen")  # or a renamed copy
+    if state:
         return "simulator state"
     init = (info.get("init") or {}).get("path") or (info.get("train") or {}).get("init")
     if init:
