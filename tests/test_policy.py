@@ -107,6 +107,23 @@ def test_fine_tune_from_checkpoint(data, trained, tmp_path):
         train_bc.main(args(d, tmp_path / "ft2", init=str(trained / "policy"), hidden=32))
 
 
+def test_checkpoint_keeps_its_training_sets_oracle(data, trained, tmp_path):
+    """A set made from simulator state (a renamed copy of SteerGen's bridges) is recorded as such in the
+    checkpoint at training time, so the label survives the file being moved or deleted."""
+    import steer_scores
+    d = data[0]
+    arrays, meta = dataset.load(str(d / "b.rsd.zst"))
+    dataset.save(str(tmp_path / "renamed.rsd.zst"), arrays, {**meta, "options": {"source": "steergen"}})
+    out = tmp_path / "ft"
+    assert train_bc.main(args(d, out, init=str(trained / "policy"), steps=2, warmup=1,
+                              data=f"{d / 'a.rsd.zst'}:1,{tmp_path / 'renamed.rsd.zst'}:1")) == 0
+    sets = pm.load(str(out / "policy")).info["datasets"]
+    assert "oracle" not in sets[0] and sets[1]["oracle"] == "simulator state"
+    assert "oracle" not in json.dumps(pm.load(str(trained / "policy")).info["datasets"])
+    (tmp_path / "renamed.rsd.zst").unlink()
+    assert steer_scores.oracle_of(str(out / "policy")) == "simulator state"
+
+
 def test_sample_shape_and_determinism(trained):
     pol = pm.load(str(trained / "policy"))
     feats = np.random.default_rng(0).normal(size=(3, pol.cfg.obs_dim)).astype(np.float32) * .1

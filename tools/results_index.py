@@ -13,7 +13,7 @@ DIR/rollouts.jsonl (compressed) under docs/results/<protocol>/<label>/ and recor
 the summary's provenance (`--checkpoint` names where the measured weights are kept if they moved);
 `check` fails (exit 1) if a file or the checkpoint is missing, a summary's policy sha256
 differs from the entry's or from the checkpoint's weights, the rollouts do not give the summary's
-count, or two entries of one checkpoint, protocol and seed disagree.
+count, or two entries of one checkpoint, protocol, seed and noise scale disagree.
 
 Over training seeds: `add --group NAME --train-seed N` marks an entry as training seed N of a
 method (entries without them, as all older ones, are single results). `table` then appends an "Over
@@ -32,7 +32,6 @@ import json
 import os
 import sys
 import tempfile
-from collections import Counter
 from pathlib import Path
 
 import zstandard
@@ -141,10 +140,13 @@ def check(args) -> int:
             problems.append(f"{name}: the rollouts do not give the summary's {s['num_rollouts']}")
         if finite(s["steerability_score"]) != e["steerability"]:
             problems.append(f"{name}: steerability {e['steerability']} is not the summary's")
-        key = (e["weights_sha256"], e["protocol"], e["eval_seed"], e.get("layout_purpose"))
-        if key in seen and seen[key] != s["steerability_score"]:
-            problems.append(f"{name}: disagrees with another summary of the same checkpoint and protocol")
-        seen[key] = s["steerability_score"]
+        key = (e["weights_sha256"], e["protocol"], e["eval_seed"], e.get("layout_purpose"), e.get("noise_scale"))
+        c = s.get("config") or {}
+        key += (c.get("sources"), c.get("targets"), c.get("single_task"))     # the same grid
+        score = (finite(s["steerability_score"]), finite(s.get("single_task_success")))
+        if key in seen and seen[key] != score:
+            problems.append(f"{name}: disagrees with another summary of the same checkpoint, protocol and noise")
+        seen[key] = score
     for p in problems:
         print(f"error: {p}", file=sys.stderr)
     print(f"{len(index['results'])} results, {len(problems)} problems", file=sys.stderr)
@@ -207,17 +209,19 @@ def seeds_table(index: dict) -> str:
     # compared with its first group
     runs_of = {key: [seed_report.load_run(str(ROOT / e["summary"])) for e in g] for key, g in groups.items()}
     grid_of = {key: seed_report.protocol_of(r[0].summary)["grid"] for key, r in runs_of.items()}
-    dom_of = {key: (key[0], g[0].get("eval_seed"), json.dumps(grid_of[key], sort_keys=True))
-              for key, g in groups.items()}
+    dom_of = {key: (key[0], g[0].get("eval_seed"), json.dumps(grid_of[key], sort_keys=True), g[0].get("noise_scale"))
+              for key, g in groups.items()}        # ... and sampling noise scale
     domains = list(dict.fromkeys(dom_of.values()))
-    grids_per_seed = Counter(d[:2] for d in domains)
     others = []
     for dom in domains:
-        protocol, eval_seed, grid = dom
-        where = protocol          # the protocol, and the grid when several share this evaluation seed
-        if grids_per_seed[(protocol, eval_seed)] > 1:
+        protocol, eval_seed, grid, noise = dom
+        where = protocol          # the protocol, and the grid or noise when several share this evaluation seed
+        alike = [d for d in domains if d[:2] == dom[:2]]
+        if len({d[2] for d in alike}) > 1:
             g0 = json.loads(grid)
             where += f", {g0['single_task']} per task" if g0.get("single_task") else f", {g0.get('repeats')} repeats"
+        if len({d[3] for d in alike}) > 1:
+            where += f", noise {noise}"
         name = where if len(domains) == 1 else where.replace(protocol, f"{protocol}, eval seed {eval_seed}", 1)
         names = [g for (p, g) in groups if dom_of[(p, g)] == dom]
         ref = index.get("reference") if index.get("reference") in names else names[0]

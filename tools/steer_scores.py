@@ -254,11 +254,26 @@ EXPERT_RUNS = ("xswitch",)
 STATE_RUNS = ("steergen",)
 
 
+def dataset_oracle(path: str, meta: dict) -> str:
+    """"" or why one training set used an oracle: collected with the scripted expert (an SRBC set
+    whose collecting policy was the expert, the known expert-finished runs by name), an oracle its
+    meta names, or simulator state (SteerGen bridges, by name or by the set's recorded source)."""
+    srbc = meta.get("srbc") or {}
+    if any(r in path for r in EXPERT_RUNS) or "expert" in str((srbc.get("config") or {}).get("policy", "")) \
+            or srbc.get("oracle"):
+        return "scripted expert after the switch"
+    if meta.get("oracle"):
+        return str(meta["oracle"])
+    if any(r in path for r in STATE_RUNS) or (meta.get("options") or {}).get("source") == "steergen":
+        return "simulator state"
+    return ""
+
+
 def oracle_of(checkpoint: str, _seen: set | None = None) -> str:
     """"" or why a checkpoint's training data used an oracle ("scripted expert after the switch",
-    "simulator state"): its config.json's info (an explicit info.oracle / info.train.oracle, the
-    training sets' meta if the files are here: an SRBC set collected with the expert, the known
-    expert-finished SRBC runs by name), then the same for its init checkpoint, and so on."""
+    "simulator state"): its config.json's info (an explicit info.oracle / info.train.oracle, each
+    training set's oracle as train_bc recorded it, else dataset_oracle of the set if the file is here),
+    then the same for its init checkpoint, and so on; a scripted expert outranks simulator state."""
     from pathlib import Path
     seen = _seen if _seen is not None else set()
     p = Path(checkpoint)
@@ -276,18 +291,12 @@ def oracle_of(checkpoint: str, _seen: set | None = None) -> str:
             return o if isinstance(o, str) else "oracle"
     state = False                   # an expert in any training set outranks simulator state
     for d in info.get("datasets") or []:
-        path = str(d.get("path", ""))
-        if any(r in path for r in EXPERT_RUNS):
-            return "scripted expert after the switch"
-        meta = _dataset_meta(path)
-        srbc = (meta or {}).get("srbc") or {}
-        pol = str((srbc.get("config") or {}).get("policy", ""))
-        if "expert" in pol or srbc.get("oracle"):
-            return "scripted expert after the switch"
-        if (meta or {}).get("oracle"):
-            return str(meta["oracle"])
-        state = (state or any(r in path for r in STATE_RUNS)                     # bridges by name,
-                 or ((meta or {}).get("options") or {}).get("source") == "steergen")  # or a renamed copy
+        path = str(d.get("path", ""))   # recorded at training time (train_bc), else read from the set here
+        o = d.get("oracle") or dataset_oracle(path, _dataset_meta(path) or {})
+        if o == "simulator state":
+            state = True
+        elif o:
+            return o
     if state:
         return "simulator state"
     init = (info.get("init") or {}).get("path") or (info.get("train") or {}).get("init")

@@ -19,7 +19,10 @@ end, DIR/loss.csv and DIR/loss.png. Re-running the same command resumes from the
 and ends with weights identical to an uninterrupted run; a different configuration is refused.
 --init CKPT fine-tunes: the run starts from that policy's weights and keeps its vocabulary and
 observation/action normalization (so step 0 is exactly that policy); the checkpoint's path and
-weight hash are recorded in the new policy's config ("init").
+weight hash are recorded in the new policy's config ("init"); its size must be given (--hidden).
+Each training set's path, sha256, frames and weight go into the config ("datasets"), with "oracle"
+when the set was made with one (steer_scores.dataset_oracle: SteerGen's bridges are simulator state),
+so results stay labelled after the file moves.
 stdout: one JSON summary line; stderr: progress and diagnostics.
 """
 from __future__ import annotations
@@ -44,6 +47,7 @@ import cli
 import dataset
 import lcmlog
 import png
+import steer_scores
 from policy import model as pm
 
 STATE_FORMAT, STATE_VERSION = "resteer-bc-state", 1
@@ -68,7 +72,7 @@ class Args:
     layers: int = 3             # velocity MLP hidden layers
     joint_vel: bool = False     # also observe the arm joint velocities (tried: lower loss but worse closed loop, 0.41 vs 0.56)
     act_norm: bool = True       # normalise each action dimension to zero mean / unit std
-    init: str = ""              # fine-tune: start from this policy checkpoint (its weights, vocabulary, normalization, size)
+    init: str = ""              # fine-tune: start from this policy checkpoint (its weights, vocabulary, normalization; --hidden/--layers must be its size)
     seed: int = 0               # seed of the init, frame order, noise and flow times
     threads: int = 1            # torch threads (part of the result: fixed for determinism)
     ckpt_every: int = 1000      # steps between resumable checkpoints
@@ -174,6 +178,9 @@ def load_data(specs, horizon: int, joint_vel: bool = False):
         frame_text.append(np.array([texts.index(s) if s else -1 for s in tasks])[tid])
         infos.append({"path": path, "sha256": digest, "frames": len(f), "weight": w,
                       "episodes": int(len(np.unique(a["episode"])))})
+        oracle = steer_scores.dataset_oracle(path, meta)    # kept with the checkpoint: the file may move
+        if oracle:
+            infos[-1]["oracle"] = oracle
         off += len(f)
     if len({x.shape[1] for x in feats}) > 1 or len({x.shape[1] for x in acts}) > 1:
         raise cli.UserError("datasets have different observation or action layouts (feature sizes "
@@ -295,7 +302,8 @@ def main(a: Args) -> int:
                 (base.cfg.hidden, base.cfg.layers) != (a.hidden, a.layers):
             raise cli.UserError(f"--init {a.init}: obs_dim {base.cfg.obs_dim}, hidden {base.cfg.hidden}, "
                                 f"layers {base.cfg.layers} do not match this run ({feats.shape[1]}, "
-                                f"{a.hidden}, {a.layers})")
+                                f"{a.hidden}, {a.layers}); a fine-tune keeps the size: --hidden {base.cfg.hidden} "
+                                f"--layers {base.cfg.layers}")
         try:
             base.tokenize(texts)
         except pm.UnknownInstruction as e:
@@ -319,8 +327,8 @@ def main(a: Args) -> int:
             raise cli.UserError(f"cannot resume: {e}") from None
         diff = sorted(k for k in set(train) | set(scfg["train"])
                       if train.get(k) != scfg["train"].get(k))
-        same = [{k: v for k, v in d.items() if k != "path"} for d in scfg["datasets"]] == \
-            [{k: v for k, v in d.items() if k != "path"} for d in infos]
+        same = [{k: v for k, v in d.items() if k not in ("path", "oracle")} for d in scfg["datasets"]] == \
+            [{k: v for k, v in d.items() if k not in ("path", "oracle")} for d in infos]
         same = same and (scfg.get("init") or {}).get("sha256") == (init_info or {}).get("sha256")
         if diff or not same:
             raise cli.UserError(f"{a.out} holds a run with another configuration "
