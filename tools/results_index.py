@@ -13,7 +13,8 @@ DIR/rollouts.jsonl (compressed) under docs/results/<protocol>/<label>/ and recor
 the summary's provenance (`--checkpoint` names where the measured weights are kept if they moved);
 `check` fails (exit 1) if a file or the checkpoint is missing, a summary's policy sha256
 differs from the entry's or from the checkpoint's weights, the rollouts do not give the summary's
-count, or two entries of one checkpoint, protocol, seed and noise scale disagree.
+count, or two entries of one checkpoint, protocol and grid, seed and noise scale disagree (steerability
+or single-task success).
 
 Over training seeds: `add --group NAME --train-seed N` marks an entry as training seed N of a
 method (entries without them, as all older ones, are single results). `table` then appends an "Over
@@ -145,7 +146,7 @@ def check(args) -> int:
         key += (c.get("sources"), c.get("targets"), c.get("single_task"))     # the same grid
         score = (finite(s["steerability_score"]), finite(s.get("single_task_success")))
         if key in seen and seen[key] != score:
-            problems.append(f"{name}: disagrees with another summary of the same checkpoint, protocol and noise")
+            problems.append(f"{name}: disagrees with another summary of the same checkpoint, grid, seed and noise")
         seen[key] = score
     for p in problems:
         print(f"error: {p}", file=sys.stderr)

@@ -13,7 +13,8 @@ episode end the chunk is padded (--pad hold: zero motion, the last gripper comma
 repeat: the last action repeated). AdamW, linear warm-up then cosine decay to lr*min_lr_ratio,
 EMA of the weights (saved as the policy). Deterministic: torch.manual_seed(seed) for the init,
 a numpy Generator(seed) for frames, noise and flow times, fixed torch threads.
---out DIR gets DIR/policy (the EMA policy, model.load-able), DIR/state-<step> (weights, EMA,
+--out DIR gets DIR/policy (the EMA policy, model.load-able; rewritten at every checkpoint, so a run is
+finished when it prints its summary line, not when DIR/policy appears), DIR/state-<step> (weights, EMA,
 AdamW moments, RNG state, loss history; npz + json, atomic) every --ckpt-every steps and at the
 end, DIR/loss.csv and DIR/loss.png. Re-running the same command resumes from the newest state
 and ends with weights identical to an uninterrupted run; a different configuration is refused.
