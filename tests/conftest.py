@@ -21,6 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 for _d in (ROOT, ROOT / "tools", ROOT / "build" / "lcmgen" / "python"):
     if str(_d) not in sys.path:
         sys.path.insert(0, str(_d))
+import blas_pin  # noqa: E402,F401  (before numpy: the experts' OpenBLAS kernels of every CPU)
 import procs  # noqa: E402
 import waypoints  # noqa: E402
 SIM = procs.SIM

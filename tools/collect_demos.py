@@ -30,6 +30,7 @@ logs in path order, shard by shard.)
 """
 from __future__ import annotations
 
+import blas_pin  # noqa: F401  (first: the same OpenBLAS kernels on every CPU)
 import json
 import sys
 import time

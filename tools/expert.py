@@ -15,6 +15,7 @@ and action noise from (seed, layout seed, task, switch step): same seeds, same d
 """
 from __future__ import annotations
 
+import blas_pin  # noqa: F401  (first: the same OpenBLAS kernels on every CPU)
 import sys
 import time
 from dataclasses import dataclass

@@ -10,6 +10,7 @@ stdout, and saves rendered agentview frames as PNG under --out.
 """
 from __future__ import annotations
 
+import blas_pin  # noqa: F401  (first: the same OpenBLAS kernels on every CPU)
 import sys
 import time
 from dataclasses import dataclass

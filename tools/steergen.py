@@ -61,6 +61,7 @@ dataset with them (log_to_dataset.py --images); with --lcm-url the sim must have
 """
 from __future__ import annotations
 
+import blas_pin  # noqa: F401  (first: the same OpenBLAS kernels on every CPU)
 import hashlib
 import json
 import sys
