@@ -43,6 +43,11 @@ def test_select_eval_band_edges_and_same_task():
     assert sel[(0, 1, 10)] == {"eval_rate": 0.2, "eval_rollouts": 10}
     assert list(srbc_plan.select_eval(recs, 0.2, 0.9, "cell", 1, 0)) == [(0, 1, 10), (0, 2, 10), (1, 2, 0), (1, 2, 20)]
     assert srbc_plan.select_eval(recs, 0.2, 0.9, "cell", 11, 1) == {}        # too few rollouts per cell
+    # plain: only the j == i cells (a task's own rollouts), the band and min_k as before
+    assert list(srbc_plan.select_eval(recs, 0.2, 0.9, "cell", 1, 0, plain=True)) == [(0, 0, 10)]
+    single = [rec(t, t, 0, r, r < n) for t, n in [(0, 6), (1, 10), (2, 0)] for r in range(10)]
+    assert list(srbc_plan.select_eval(single, 0.0, 1.0, "cell", 1, 0, plain=True)) == [(0, 0, 0), (1, 1, 0), (2, 2, 0)]
+    assert srbc_plan.select_eval(single, 0.0, 1.0, "cell", 1, 1, plain=True) == {}
     # quick protocol (1 rollout per cell): rates per pair over its k, then every evaluated k
     quick = [rec(0, 1, 20, 0, True), rec(0, 1, 40, 0, False), rec(0, 1, 60, 0, False),
              rec(0, 2, 20, 0, True), rec(3, 3, 20, 0, False), rec(3, 3, 40, 0, True)]

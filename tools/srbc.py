@@ -10,7 +10,8 @@
    (--group cell: per (i, j, k); pair: per (i, j) over its k, then every evaluated k; an indexed
    result's directory, with rollouts.jsonl.zst, works as it is); pool "cmi" =
    the (i, j, k) of low-CMI tuples (tools/cmi.py low_cmi.json, or cmi_states.jsonl re-selected
-   with --cmi-fraction). -> <out>/selection.json.
+   with --cmi-fraction). --plain --min-k 0 on a --single-task evaluation selects the plain
+   rollouts (i, i, 0) instead: the policy's own plain-task successes. -> <out>/selection.json.
 2. Collect rollouts of the current policy through the sims on the bus (tools/evaluate.py with
    --record): repeats in batches of --batch (0-9 for every configuration, then 10-19 for those
    with < --successes successes, ...) up to --attempts (--give-up N: none after N rollouts without
@@ -72,7 +73,7 @@ ROOT = Path(__file__).resolve().parents[1]
 FORMAT_VERSION = 1
 RUNTIME = ("lcm_url", "sims", "discover_s", "stop_after", "rounds")   # do not change any result
 # options added later: left out of config.json at these values (earlier runs resume)
-LATER_DEFAULTS = {"cameras": "", "order": "config", "give_up": 0, "collect_noise": 0.5}
+LATER_DEFAULTS = {"cameras": "", "order": "config", "give_up": 0, "collect_noise": 0.5, "plain": False}
 POOLS = ("eval", "cmi")
 
 
@@ -86,6 +87,7 @@ class Args:
     min_rollouts: int = 1          # eval pool: ignore cells (or pairs) with fewer rollouts
     cmi_fraction: float = 0.5      # cmi_states.jsonl input: keep this lowest fraction per source task
     min_k: int = 1                 # drop configurations with switch step < this (k = 0 is no switch)
+    plain: bool = False            # eval pool: the plain cells (j == i; with --min-k 0 a --single-task evaluation's) instead of switches
     successes: int = 5             # successes kept per configuration
     attempts: int = 50             # rollouts per configuration at most
     batch: int = 10                # repeat indices per batch
@@ -272,7 +274,7 @@ def select(args: Args) -> dict:
     pools, tasks, inputs = {}, None, {}
     if args.eval:
         recs, tasks, inputs["eval_sha256"] = load_eval(args.eval)
-        pools["eval"] = plan.select_eval(recs, lo, hi, args.group, args.min_rollouts, args.min_k)
+        pools["eval"] = plan.select_eval(recs, lo, hi, args.group, args.min_rollouts, args.min_k, args.plain)
     if args.cmi:
         low, instr, inputs["cmi_sha256"] = load_cmi(args.cmi, args.cmi_fraction)
         if tasks is not None and instr != tasks:
@@ -444,7 +446,7 @@ def main(args: Args) -> dict:
                                         "config": config, **sel})
     print(f"srbc: {len(sel['configs'])} configurations ({sel['per_pool']})", file=sys.stderr)
     if not sel["configs"]:
-        raise UserError("no switch configuration selected (check --band, --group, --min-k)")
+        raise UserError("no switch configuration selected (check --band, --group, --min-k, --plain)")
     policy, rounds, pool_of = "", [], {(c["source"], c["target"], c["k"]): c["pools"] for c in sel["configs"]}
     episodes: list[dict] = []
     for rnd in range(args.rounds):

@@ -14,8 +14,10 @@ import numpy as np
 
 
 # ---------------------------------------------------------------------------- selection
-def select_eval(records: list[dict], lo: float, hi: float, group: str, min_rollouts: int, min_k: int) -> dict:
-    """{(i, j, k): info} of the cells (or pairs) with success rate in [lo, hi], j != i, k >= min_k."""
+def select_eval(records: list[dict], lo: float, hi: float, group: str, min_rollouts: int, min_k: int,
+                plain: bool = False) -> dict:
+    """{(i, j, k): info} of the cells (or pairs) with success rate in [lo, hi], j != i, k >= min_k
+    (plain: the j == i cells instead, the plain rollouts of a task)."""
     stats, ks = {}, {}
     for r in records:
         key = (r["source"], r["target"]) + ((r["k"],) if group == "cell" else ())
@@ -24,7 +26,7 @@ def select_eval(records: list[dict], lo: float, hi: float, group: str, min_rollo
         ks.setdefault(key, set()).add(r["k"])
     out = {}
     for key, (s, c) in sorted(stats.items()):
-        if key[0] == key[1] or c < min_rollouts or not lo - 1e-9 <= s / c <= hi + 1e-9:
+        if (key[0] == key[1]) != plain or c < min_rollouts or not lo - 1e-9 <= s / c <= hi + 1e-9:
             continue
         for k in sorted(ks[key]):
             if k >= min_k:
