@@ -14,6 +14,7 @@ Prints a markdown table (task | successes/N | mean steps) on stdout, progress on
 """
 from __future__ import annotations
 
+import blas_pin  # noqa: F401  (first: the same OpenBLAS kernels on every CPU)
 import argparse
 import subprocess
 import sys

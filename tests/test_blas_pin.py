@@ -10,7 +10,9 @@ from conftest import ROOT
 
 import blas_pin
 
-EXPERT_TOOLS = ["collect_demos.py", "steergen.py", "expert.py", "scripted_demo.py"]
+# every file that runs a scripted expert in its own process (resteer_loop calls collect_demos and steergen in-process)
+EXPERT_TOOLS = ["tools/collect_demos.py", "tools/steergen.py", "tools/expert.py", "tools/scripted_demo.py",
+                "tools/resteer_loop.py", "bench/expert_success.py"]
 ASK = "import blas_pin, numpy, os; print(os.environ.get('OPENBLAS_CORETYPE'), blas_pin.corename())"
 
 
@@ -43,7 +45,7 @@ def test_pins_haswell_unless_the_user_chose():
 
 def test_expert_tools_pin_before_numpy():
     for name in EXPERT_TOOLS:
-        tree = ast.parse((ROOT / "tools" / name).read_text())
+        tree = ast.parse((ROOT / name).read_text())
         imports = [n for n in tree.body if isinstance(n, (ast.Import, ast.ImportFrom))
                    and getattr(n, "module", None) != "__future__"]
         first = imports[0]

@@ -5,13 +5,13 @@
 
 numpy's OpenBLAS picks its kernels by CPU when numpy loads. The scripted experts' small matrix
 products and norms (tools/waypoints.py) then round differently in the last bit on a CPU whose
-kernels are AVX-512 ones (SkylakeX, Cooperlake, Zen 4 where detected as such): episodes drift,
-and data/SHA256SUMS is not re-made byte for byte (the same 50 drawer demos: 5089e7d0... with the
-AVX2 kernels, 575b13bb... with SkylakeX's). Importing this module before numpy sets
-OPENBLAS_CORETYPE=Haswell unless it is set already; Haswell kernels need AVX2 and FMA (x86-64
-CPUs from 2013 on), so on a CPU without them, or not x86-64, nothing is pinned. The tools that
-run an expert (collect_demos, steergen, expert, scripted_demo) import it first; child processes
-inherit the variable.
+kernels are AVX-512 ones (SkylakeX and its successors): episodes drift, and data/SHA256SUMS is
+not re-made byte for byte (the same 50 drawer demos: 5089e7d0... with the AVX2 kernels,
+575b13bb... with SkylakeX's). Importing this module before numpy sets OPENBLAS_CORETYPE=Haswell
+unless it is set already; Haswell kernels need AVX2 and FMA (x86-64 CPUs from 2013 on), so on a
+CPU without them, or not x86-64, nothing is pinned. The files that run an expert in their own
+process (collect_demos, steergen, expert, scripted_demo, resteer_loop, bench/expert_success)
+import it first; child processes inherit the variable.
 """
 from __future__ import annotations
 

@@ -35,6 +35,7 @@ be compared over seeds. stdout: the results table.
 """
 from __future__ import annotations
 
+import blas_pin  # noqa: F401  (first: the same OpenBLAS kernels on every CPU)
 import contextlib
 import json
 import math
