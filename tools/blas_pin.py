@@ -49,17 +49,12 @@ def pin() -> str | None:
 
 
 def corename() -> str:
-    """The kernel family numpy's OpenBLAS uses in this process ("" when it cannot be asked)."""
+    """The kernel family numpy's bundled OpenBLAS uses in this process ("" without a bundled one)."""
     import numpy
-    libs = glob.glob(os.path.join(os.path.dirname(numpy.__file__), os.pardir, "numpy.libs", "*openblas*.so*"))
-    for path in libs:
-        lib = ctypes.CDLL(path)
-        for name in ("scipy_openblas_get_corename64_", "openblas_get_corename64_", "openblas_get_corename"):
-            fn = getattr(lib, name, None)
-            if fn is not None:
-                fn.restype = ctypes.c_char_p
-                return fn().decode()
+    for path in glob.glob(os.path.join(os.path.dirname(numpy.__file__), os.pardir, "numpy.libs", "*openblas*.so*")):
+        fn = ctypes.CDLL(path).scipy_openblas_get_corename64_
+        fn.restype = ctypes.c_char_p
+        return fn().decode()
     return ""
-
 
 pin()
