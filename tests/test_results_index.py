@@ -10,6 +10,7 @@ from pathlib import Path
 
 import results_index
 import steer_scores
+from eval_provenance import lift_of
 
 ROOT = Path(__file__).resolve().parent.parent
 NUMBER = re.compile(r"(?<![\d.])[01]\.\d{2,3}(?![\d])")
@@ -66,7 +67,7 @@ def test_oracle_results_are_labelled():
 
 
 def summary_groups(paths) -> dict:
-    """{(weights sha256, protocol and grid, eval seed, layout purpose, noise scale): [(path, scores)]}
+    """{(weights sha256, protocol and grid, eval seed, layout purpose, noise scale, lift): [(path, scores)]}
     of evaluation summaries; scores = steerability, single-task success, rollouts, per-cell rates."""
     groups: dict = {}
     for p in paths:
@@ -75,7 +76,8 @@ def summary_groups(paths) -> dict:
         pol = prov["policy"]
         key = (pol["weights_sha256"], prov["protocol"], tuple(c.get("switch_steps") or ()), c.get("single_task"),
                c.get("sources"), c.get("targets"), c.get("cells"), c.get("step_limit"), prov["seed"],
-               c.get("layout_purpose", "eval"), pol.get("noise_scale"), pol.get("n_execute"))
+               c.get("layout_purpose", "eval"), pol.get("noise_scale"), pol.get("n_execute"),
+               lift_of(pol.get("checkpoint", ""))[1])   # served with --lift-steps: another policy
         scores = (results_index.finite(s["steerability_score"]), s["single_task_success"], s["num_rollouts"],
                   steer_scores.cell_rates(s))
         groups.setdefault(key, []).append((str(p), scores))

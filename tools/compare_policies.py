@@ -43,6 +43,7 @@ class Args:
     quick: bool = True             # quick grid (else the full protocol, ~20,000 rollouts per checkpoint)
     single_task: int = 0           # instead of a grid: this many plain rollouts (k = 0) per task
     noise_scale: float = -1.0      # policy sampling noise scale (-1: serve_policy.py's default)
+    lift_steps: int = 0            # serve_policy.py --lift-steps: a fixed lift for this many steps after each switch (0 = off)
     envs: int = 16                 # envs of the private sim daemon
     threads: int = 2               # physics threads of the private sim daemon
     lcm_url: str = ""              # use the sims on this bus ("" = start a private daemon)
@@ -66,6 +67,7 @@ class Args:
         cli.in_range("--envs", self.envs, 1, 4096)
         cli.in_range("--threads", self.threads, 1, 256)
         cli.in_range("--single-task", self.single_task, 0, 100)
+        cli.in_range("--lift-steps", self.lift_steps, 0, 40)
         cli.in_range("--seed", self.seed, 0, seeds.MAX_ROLLOUT_SEED)   # evaluate's layout namespace
         cli.task_list("--sources", self.sources)
         cli.task_list("--targets", self.targets)
@@ -109,6 +111,7 @@ def main(args: Args) -> int:
             d.mkdir(parents=True, exist_ok=True)
             log = d / "policy.log"
             extra = ["--noise-scale", args.noise_scale] if args.noise_scale >= 0 else []
+            extra += ["--lift-steps", args.lift_steps] if args.lift_steps else []
             with open(log, "w") as lf:
                 pol = procs.start_policy(url, ckpt, gather_ms=10, extra=extra, stdout=subprocess.DEVNULL, stderr=lf)
             try:

@@ -24,6 +24,20 @@ POLICY_FIELDS = ("policy_id", "backend", "checkpoint", "weights_sha256", "noise_
 IDENTITY = ("weights_sha256", "backend", "checkpoint", "noise_scale", "n_execute", "seed")   # "the same policy"
 
 
+def lift_of(checkpoint: str) -> tuple[str, int]:
+    """(checkpoint path, lift steps) of an announced local checkpoint: serve_policy.py --lift-steps N
+    announces it as 'PATH {"lift_steps":N}' (0: no lift)."""
+    path, sep, tail = (checkpoint or "").rpartition(" {")
+    if sep:
+        try:
+            n = json.loads("{" + tail).get("lift_steps")
+        except (ValueError, AttributeError):
+            n = None
+        if isinstance(n, int) and n > 0:
+            return path, n
+    return checkpoint, 0
+
+
 def policy_dict(m) -> dict:
     """The recorded fields of a policy_info_t (utime is volatile: not recorded)."""
     return {f: getattr(m, f) for f in POLICY_FIELDS}

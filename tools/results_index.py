@@ -13,8 +13,8 @@ DIR/rollouts.jsonl (compressed) under docs/results/<protocol>/<label>/ and recor
 the summary's provenance (`--checkpoint` names where the measured weights are kept if they moved);
 `check` fails (exit 1) if a file or the checkpoint is missing, a summary's policy sha256
 differs from the entry's or from the checkpoint's weights, the rollouts do not give the summary's
-count, or two entries of one checkpoint, protocol and grid, seed and noise scale disagree (steerability
-or single-task success).
+count, or two entries of one checkpoint, protocol and grid, seed, noise scale and lift (serve_policy.py
+--lift-steps, recorded as the entry's lift_steps) disagree (steerability or single-task success).
 
 Over training seeds: `add --group NAME --train-seed N` marks an entry as training seed N of a
 method (entries without them, as all older ones, are single results). `table` then appends an "Over
@@ -39,6 +39,7 @@ import zstandard
 
 import cli
 from cli import UserError
+from eval_provenance import lift_of
 
 ROOT = Path(__file__).resolve().parents[1]
 INDEX = ROOT / "docs" / "results" / "index.json"
@@ -88,7 +89,7 @@ def add(args) -> int:
     write_atomic(dest / "rollouts.jsonl.zst", zstandard.ZstdCompressor(level=19).compress(rollouts))
     for png in sorted(src.glob("*.png")):
         write_atomic(dest / png.name, png.read_bytes())
-    checkpoint = policy["checkpoint"]
+    checkpoint, lift = lift_of(policy["checkpoint"])   # served with --lift-steps: the path, and the lift recorded
     if args.checkpoint:      # the measured weights, copied to where they are kept (e.g. ckpt/NAME/policy)
         if cli.weights_sha256(cli.checkpoint("--checkpoint", args.checkpoint)) != policy["weights_sha256"]:
             raise UserError(f"--checkpoint {args.checkpoint}: not the weights {src}/summary.json measured")
@@ -107,6 +108,8 @@ def add(args) -> int:
         "steerability": finite(summary["steerability_score"]), "steerability_se": finite(summary["steerability_score_se"]),
         "single_task": summary["single_task_success"], "num_rollouts": summary["num_rollouts"],
     }
+    if lift:
+        entry["lift_steps"] = lift
     if args.group:
         entry["group"] = args.group
     if args.train_seed is not None:
@@ -132,6 +135,8 @@ def check(args) -> int:
         pol = (s.get("provenance") or {}).get("policy") or {}
         if pol.get("weights_sha256") != e["weights_sha256"]:
             problems.append(f"{name}: the summary's policy sha256 is not the entry's")
+        if lift_of(pol.get("checkpoint", ""))[1] != e.get("lift_steps", 0):
+            problems.append(f"{name}: the summary's policy lift (--lift-steps) is not the entry's")
         w = ROOT / e["checkpoint"]
         if not w.exists():
             problems.append(f"{name}: its checkpoint {e['checkpoint']} is not in the repository")
@@ -141,12 +146,13 @@ def check(args) -> int:
             problems.append(f"{name}: the rollouts do not give the summary's {s['num_rollouts']}")
         if finite(s["steerability_score"]) != e["steerability"]:
             problems.append(f"{name}: steerability {e['steerability']} is not the summary's")
-        key = (e["weights_sha256"], e["protocol"], e["eval_seed"], e.get("layout_purpose"), e.get("noise_scale"))
+        key = (e["weights_sha256"], e["protocol"], e["eval_seed"], e.get("layout_purpose"), e.get("noise_scale"),
+               e.get("lift_steps", 0))
         c = s.get("config") or {}
         key += (c.get("sources"), c.get("targets"), c.get("single_task"))     # the same grid
         score = (finite(s["steerability_score"]), finite(s.get("single_task_success")))
         if key in seen and seen[key] != score:
-            problems.append(f"{name}: disagrees with another summary of the same checkpoint, grid, seed and noise")
+            problems.append(f"{name}: disagrees with another summary of the same checkpoint, grid, seed, noise and lift")
         seen[key] = score
     for p in problems:
         print(f"error: {p}", file=sys.stderr)

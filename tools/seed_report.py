@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 import steer_scores
+from eval_provenance import lift_of
 from cli import UserError
 
 FORMAT, FORMAT_VERSION = "resteer-seed-report", 1
@@ -79,6 +80,7 @@ class Run:
     sha: str         # the policy weights' sha256 (provenance)
     checkpoint: str
     oracle: str      # steer_scores.oracle_of reason, "" = none
+    lift: int = 0    # serve_policy.py --lift-steps it was served with (0 = none)
 
 
 def load_run(path: str) -> Run:
@@ -88,7 +90,7 @@ def load_run(path: str) -> Run:
         raise UserError(f"{path} has no provenance (policy weights sha256): cannot tell which checkpoint it measured")
     ck = steer_scores.summary_checkpoint(s)   # or its committed copy: the oracle is read from its config
     return Run(path, s, steer_scores.cell_rates(s, path) or {}, pol["weights_sha256"], steer_scores.checkpoint_of(s),
-               steer_scores.oracle_of(ck) if ck else "")
+               steer_scores.oracle_of(ck) if ck else "", lift_of(pol.get("checkpoint", ""))[1])
 
 
 def protocol_of(s: dict) -> dict:
@@ -281,8 +283,8 @@ def main(args: Args) -> int:
                 raise UserError(f"{label} seed {i}: {s.path} measured other weights than {r.path}")
     shared = {}
     for (a, ga), (b, gb) in ((x, y) for i, x in enumerate(runs) for y in runs[i + 1:]):
-        for r in set(x.sha for x in ga) & set(x.sha for x in gb):
-            shared.setdefault(r, (a, b))
+        for r in set((x.sha, x.lift) for x in ga) & set((x.sha, x.lift) for x in gb):   # served alike, too
+            shared.setdefault(r[0], (a, b))
     for sha, (a, b) in shared.items():
         print(f"seed_report: {a} and {b} share a checkpoint ({sha[:12]})", file=sys.stderr)
     rep = report(runs, single_runs)

@@ -30,6 +30,10 @@ Its replies are checked as openpi's are; a failing or malformed one is that obse
 --auth-key FILE (tools/auth.py, docs/deploy.md "Threat model and authentication"): chunks and
 events are signed (RESTEER_SIGNED_<X>), and only signed, fresh, non-replayed observations and
 camera frames are served; plain, replayed or badly signed ones are refused and counted.
+--lift-steps N (end-effector-delta policies): the first N steps after a switch are a fixed lift (gripper
+open, straight up 2.5 cm per step, LIFT_ACTION), then the policy answers as usual; it needs no state or
+task knowledge (without it the hand often keeps what the old task picked up: docs/results/switch_lift.md).
+The announcement's checkpoint then ends in {"lift_steps":N}, so evaluations record it.
 """
 from __future__ import annotations
 
@@ -75,6 +79,7 @@ class Args:
     run_s: float = 0.0             # exit after this many seconds (0 = until killed)
     answer: str = "all"            # all | initial (only under the reset's instruction) | switched (only after a switch): share envs with another responder, e.g. tools/expert.py --answer switched
     gather_ms: float = 0.0         # wait up to this long after an observation for others to batch with (lock-step evaluation: more rows per call, less CPU; 0 = answer at once, for real time)
+    lift_steps: int = 0            # after a switch, first this many steps of LIFT_ACTION, then the policy (end-effector-delta policies; 0 = off)
     auth_key: str = ""             # shared key file (chmod 600): sign chunks and events, serve only signed observations and frames ("" = no authentication; docs/deploy.md)
 
     def check(self) -> None:
@@ -100,10 +105,13 @@ class Args:
         cli.nonneg("--noise-scale", self.noise_scale)
         cli.nonneg("--run-s", self.run_s)
         cli.nonneg("--gather-ms", self.gather_ms)
+        cli.in_range("--lift-steps", self.lift_steps, 0, LIFT_STEPS_MAX)
         answers(self.answer, None)
 
 
 BATCH_ROWS = 8  # inference batch shape, fixed
+LIFT_ACTION = (0.0, 0.0, 0.5, 0.0, 0.0, 0.0, -1.0)  # --lift-steps: +z 0.5 x 0.05 m = 2.5 cm per step, no rotation, gripper open
+LIFT_STEPS_MAX = 40   # 1 m of lift: more is never useful
 INFO_PERIOD_S = 1.0  # policy_info_t heartbeat period
 
 
@@ -121,6 +129,8 @@ def policy_info(args: Args) -> policy_info_t:
         m.weights_sha256 = policy_api.source_sha256(args.policy)
     else:
         m.checkpoint, m.weights_sha256 = f"openpi://{args.host}:{args.port}", ""
+    if args.lift_steps:   # part of what answers: recorded by evaluations, and not the same policy as without
+        m.checkpoint += " " + json.dumps({"lift_steps": args.lift_steps}, separators=(",", ":"))
     m.noise_scale, m.n_execute, m.seed = float(args.noise_scale), int(args.n_execute), int(args.seed)
     m.answer, m.code_commit = args.answer, cli.code_commit()
     return m
@@ -417,7 +427,13 @@ class Server:
                 del self.pending[key]
                 if ready:
                     obs.append(o)
-        for o, chunk in self.infer(obs) if obs else []:
+        n_lift = self.args.lift_steps
+        lift = [o for o in obs if n_lift and o.instruction_step > 0 and o.step == o.instruction_step]
+        served = self.infer([o for o in obs if not any(o is x for x in lift)]) if len(obs) > len(lift) else []
+        for o, chunk in served + [(o, None) for o in lift]:
+            is_lift = chunk is None
+            if is_lift:
+                chunk = np.tile(np.array(LIFT_ACTION), (n_lift, 1))
             c = action_chunk_t()
             c.utime = now_us()
             c.sim_id, c.env_id, c.episode_id, c.obs_step = o.sim_id, o.env_id, o.episode_id, o.step
@@ -425,7 +441,7 @@ class Server:
             c.action_space = getattr(self.backend, "action_space", action_chunk_t.EEF_DELTA)
             c.horizon, c.dim = chunk.shape
             c.actions = chunk.tolist()
-            c.n_execute = min(self.args.n_execute, c.horizon)
+            c.n_execute = c.horizon if is_lift else min(self.args.n_execute, c.horizon)
             self.bus.publish(ACTION, c)
             self.n_chunks += 1
         for item in list(self.requests):
@@ -484,6 +500,8 @@ def main(args: Args) -> int:
     if args.n_execute < 0:
         raise UserError(f"--n-execute must be >= 0 (0 = the backend's), got {args.n_execute}")
     args = replace(args, n_execute=args.n_execute or getattr(backend, "n_execute", 5))
+    if args.lift_steps and getattr(backend, "action_space", action_chunk_t.EEF_DELTA) != action_chunk_t.EEF_DELTA:
+        raise UserError("--lift-steps needs an end-effector-delta policy (this one sends joint velocities)")
     srv = Server(args, bus, backend)
     info = policy_info(args)
     bus.on_warning = srv.on_bus_warning   # undecodable messages, failed handlers: an ERROR event each (rate-limited)

@@ -342,7 +342,8 @@ def checkpoint_of(summary: dict) -> str:
                 if isinstance(v, dict):
                     v = v.get("path") or v.get("dir")
                 if isinstance(v, str) and v:
-                    return v
+                    from eval_provenance import lift_of
+                    return lift_of(v)[0]   # served with --lift-steps: the path without it
     return ""
 
 
