@@ -32,7 +32,7 @@ events are signed (RESTEER_SIGNED_<X>), and only signed, fresh, non-replayed obs
 camera frames are served; plain, replayed or badly signed ones are refused and counted.
 --lift-steps N (end-effector-delta policies): the first N steps after a switch are a fixed lift (gripper
 open, straight up 2.5 cm per step, LIFT_ACTION), then the policy answers as usual; it needs no state or
-task knowledge (without it the hand often keeps what the old task picked up: docs/results/switch_lift.md).
+task knowledge (without it the policy often stays on the old task's object: docs/results/switch_lift.md).
 The announcement's checkpoint then ends in {"lift_steps":N}, so evaluations record it.
 """
 from __future__ import annotations
