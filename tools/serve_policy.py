@@ -427,10 +427,10 @@ class Server:
                 del self.pending[key]
                 if ready:
                     obs.append(o)
-        n_lift = self.args.lift_steps
-        lift = [o for o in obs if n_lift and o.instruction_step > 0 and o.step == o.instruction_step]
-        served = self.infer([o for o in obs if not any(o is x for x in lift)]) if len(obs) > len(lift) else []
-        for o, chunk in served + [(o, None) for o in lift]:
+        n_lift, ask, lift = self.args.lift_steps, [], []
+        for o in obs:   # --lift-steps: the observation at a switch gets the lift, not the policy
+            (lift if n_lift and 0 < o.instruction_step == o.step else ask).append(o)
+        for o, chunk in (self.infer(ask) if ask else []) + [(o, None) for o in lift]:
             is_lift = chunk is None
             if is_lift:
                 chunk = np.tile(np.array(LIFT_ACTION), (n_lift, 1))

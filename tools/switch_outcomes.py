@@ -87,13 +87,8 @@ def table(label: str, rows: dict, by: str) -> str:
     head = "k" if by == "k" else "source task"
     out = [f"**{label}**", "", f"| {head} | rollouts | " + " | ".join(OUTCOMES) + " |",
            "|---|---|" + "---|" * len(OUTCOMES)]
-    total = dict.fromkeys(OUTCOMES, 0)
-    for name, n in list(rows.items()) + [("all", None)]:
-        if n is None:
-            n = total
-        else:
-            for o in OUTCOMES:
-                total[o] += n[o]
+    total = {o: sum(n[o] for n in rows.values()) for o in OUTCOMES}
+    for name, n in list(rows.items()) + [("all", total)]:
         s = sum(n.values())
         out.append(f"| {name} | {s} | " + " | ".join(f"{n[o] / s:.3f}" if s else "—" for o in OUTCOMES) + " |")
     return "\n".join(out)
