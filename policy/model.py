@@ -65,6 +65,7 @@ class ModelConfig:
     lang_hidden: int = 256   # width of the instruction encoder MLP
     time_dim: int = 64       # sinusoidal time embedding size
     flow_steps: int = 10     # Euler steps at sampling time
+    switch_steps: int = 0    # > 0: one more feature (the last), 1 while the instruction changed fewer than this many steps ago (switch_feature)
 
 
 # ---------------------------------------------------------------------------- features
@@ -118,6 +119,31 @@ def features(obs: dict, optional: bool = True, joint_pos: bool = False) -> np.nd
     return np.concatenate(parts, axis=1).astype(np.float32)
 
 
+def switch_feature(step, instruction_step, n_steps: int) -> np.ndarray:
+    """(B, 1) float32: 1 where the current instruction took effect at a step > 0 (a switch, not the
+    episode's first instruction) fewer than n_steps steps ago, else 0. Steps are sim control steps."""
+    step = np.asarray(step, np.int64).reshape(-1)
+    since = step - np.asarray(instruction_step, np.int64).reshape(-1)
+    on = (np.asarray(instruction_step).reshape(-1) > 0) & (since >= 0) & (since < n_steps)
+    return on.astype(np.float32)[:, None]
+
+
+def model_features(obs: dict, cfg: ModelConfig) -> np.ndarray:
+    """The input features of a model with configuration cfg: features() (no optional columns when
+    the switch feature follows them), then switch_feature() of obs["step"], obs["instruction_step"]
+    if cfg.switch_steps > 0 (ValueError when they are missing)."""
+    f = features(obs, optional=not cfg.switch_steps, joint_pos=cfg.joint_pos)
+    if not cfg.switch_steps:
+        return f
+    if "step" not in obs or "instruction_step" not in obs:
+        raise ValueError("observation lacks step / instruction_step (this policy sees how long ago the "
+                         "instruction changed)")
+    sw = switch_feature(obs["step"], obs["instruction_step"], cfg.switch_steps)
+    if len(sw) != len(f):
+        raise ValueError(f"step: batch size {len(sw)}, eef_pos has {len(f)}")
+    return np.concatenate([f, sw], axis=1)
+
+
 def obs_batch(msgs) -> dict:
     """The features() dict of a list of observation_t messages (the live policy process)."""
     return {"eef_pos": [m.eef_pos for m in msgs], "eef_quat": [m.eef_quat for m in msgs],
@@ -126,7 +152,8 @@ def obs_batch(msgs) -> dict:
             "object_pose": [m.object_pose for m in msgs],
             "fixture_pose": [m.fixture_pose for m in msgs],
             "fixture_joint_pos": [m.fixture_joint_pos for m in msgs],
-            "joint_pos": [m.joint_pos for m in msgs], "joint_vel": [m.joint_vel for m in msgs]}
+            "joint_pos": [m.joint_pos for m in msgs], "joint_vel": [m.joint_vel for m in msgs],
+            "step": [m.step for m in msgs], "instruction_step": [m.instruction_step for m in msgs]}
 
 
 def words(text: str) -> list[str]:

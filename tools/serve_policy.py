@@ -34,6 +34,8 @@ camera frames are served; plain, replayed or badly signed ones are refused and c
 open, straight up 2.5 cm per step, LIFT_ACTION), then the policy answers as usual; it needs no state or
 task knowledge (without it the policy often stays on the old task's object: docs/results/switch_lift.md).
 The announcement's checkpoint then ends in {"lift_steps":N}, so evaluations record it.
+A checkpoint trained with a switch input (tools/train_bc.py --switch-steps) gets it from each observation's
+step and instruction_step (policy/model.py model_features): nothing to configure here.
 """
 from __future__ import annotations
 
@@ -158,7 +160,7 @@ class LocalBackend:
 
     def features(self, obs: list) -> np.ndarray:
         """The model's input features of observation messages (raises ValueError)."""
-        return self.pm.features(self.pm.obs_batch(obs), joint_pos=self.model.cfg.joint_pos)
+        return self.pm.model_features(self.pm.obs_batch(obs), self.model.cfg)
 
     def chunks(self, obs: list, seeds: list[int]) -> np.ndarray:
         """(B, horizon, dim) for observations (raises ValueError/UnknownInstruction)."""

@@ -21,6 +21,10 @@ and ends with weights identical to an uninterrupted run; a different configurati
 --init CKPT fine-tunes: the run starts from that policy's weights and keeps its vocabulary and
 observation/action normalization (so step 0 is exactly that policy); the checkpoint's path and
 weight hash are recorded in the new policy's config ("init"); its size must be given (--hidden).
+--switch-steps N adds one input: 1 while the instruction changed (at a step > 0) fewer than N steps ago
+(policy/model.py switch_feature; a frame's instruction step is its episode's first step, so bridges and
+SRBC sets, which start at their switch, have it on for N frames, demonstrations never); an --init without
+it gets a zero-weight input column (step 0 is still that policy), normalised with the training mix's stats.
 Each training set's path, sha256, frames and weight go into the config ("datasets"), with "oracle"
 when the set was made with one (steer_scores.dataset_oracle: SteerGen's bridges are simulator state),
 so results stay labelled after the file moves.
@@ -28,6 +32,7 @@ stdout: one JSON summary line; stderr: progress and diagnostics.
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import io
 import json
@@ -73,6 +78,8 @@ class Args:
     layers: int = 3             # velocity MLP hidden layers
     joint_vel: bool = False     # also observe the arm joint velocities (tried: lower loss but worse closed loop, 0.41 vs 0.56)
     act_norm: bool = True       # normalise each action dimension to zero mean / unit std
+    switch_steps: int = 0       # > 0: the policy also sees whether the instruction changed fewer than this many steps ago (ModelConfig.switch_steps; a frame's instruction step is its episode's first step); an --init without it gets a zero input column
+    switch_data: str = ""       # with --switch-steps: 0-based indices (in --data order) of the datasets whose switches set the feature, e.g. "4" ("" = all; the others' frames get 0)
     init: str = ""              # fine-tune: start from this policy checkpoint (its weights, vocabulary, normalization; --hidden/--layers must be its size)
     seed: int = 0               # seed of the init, frame order, noise and flow times
     threads: int = 1            # torch threads (part of the result: fixed for determinism)
@@ -96,6 +103,10 @@ class Args:
             cli.nonneg("--" + name.replace("_", "-"), getattr(self, name))
         cli.in_range("--min-lr-ratio", self.min_lr_ratio, 0, 1)
         cli.in_range("--ema", self.ema, 0, 1)
+        cli.in_range("--switch-steps", self.switch_steps, 0, 1000)
+        n = len(parse_data(self.data))
+        if self.switch_data and (not self.switch_steps or any(i not in range(n) for i in switch_sets(self.switch_data))):
+            raise cli.UserError(f"--switch-data {self.switch_data!r}: needs --switch-steps and indices 0..{n - 1} of --data")
         if self.init:
             cli.checkpoint("--init", self.init)
 
@@ -149,12 +160,23 @@ def chunk_index(episode: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarr
     return np.minimum(raw, last[:, None]), raw > last[:, None]
 
 
-def load_data(specs, horizon: int, joint_vel: bool = False):
+def switch_sets(spec: str) -> list[int]:
+    """--switch-data's dataset indices ("" = none listed; UserError if not integers)."""
+    try:
+        return [int(x) for x in spec.split(",") if x.strip()]
+    except ValueError:
+        raise cli.UserError(f"--switch-data {spec!r}: comma-separated dataset indices, e.g. 4") from None
+
+
+def load_data(specs, horizon: int, joint_vel: bool = False, switch_steps: int = 0, switch_only=None):
     """Concatenated training arrays of all datasets plus per-dataset info. Datasets of 8-D
-    (joint-velocity) actions also get the joint positions as features (ModelConfig.joint_pos)."""
+    (joint-velocity) actions also get the joint positions as features (ModelConfig.joint_pos);
+    switch_steps > 0 appends pm.switch_feature, a frame's instruction step being its episode's first
+    step (bridges and SRBC sets start at their switch; demonstrations at 0). switch_only: the indices
+    of the datasets whose switches count (None = all); the others' frames get 0."""
     feats, acts, cidx, pads, texts, frame_text, infos = [], [], [], [], [], [], []
     off = 0
-    for path, w in specs:
+    for n_set, (path, w) in enumerate(specs):
         try:
             a, meta = dataset.load(path)
             with open(path, "rb") as f:
@@ -166,6 +188,10 @@ def load_data(specs, horizon: int, joint_vel: bool = False):
             raise cli.UserError(f"{path}: frames with a task id without an instruction")
         try:
             f = pm.features(a, optional=joint_vel, joint_pos=a["action"].shape[1] == 8)
+            if switch_steps:
+                counted = "episode_step_start" in a and (switch_only is None or n_set in switch_only)
+                start = a["episode_step_start"][a["episode"]] if counted else np.zeros(len(f))
+                f = np.concatenate([f, pm.switch_feature(a["step"], start, switch_steps)], axis=1)
             ci, pad = chunk_index(a["episode"], horizon)
         except ValueError as e:
             raise cli.UserError(f"{path}: {e}") from None
@@ -203,6 +229,20 @@ class Sampler:
         d = np.minimum(np.searchsorted(self.cdf, rng.random(b) * self.cdf[-1], side="right"),
                        len(self.n) - 1)
         return self.off[d] + np.minimum((rng.random(b) * self.n[d]).astype(np.int64), self.n[d] - 1)
+
+
+def with_switch_input(base: pm.FlowPolicy, switch_steps: int, mean: float, std: float) -> pm.FlowPolicy:
+    """base with one more input feature (pm.switch_feature) whose weights are zero: the same policy
+    as base at step 0 whatever the feature's value. The feature is normalised with the training mix's
+    mean and std (as a policy trained from scratch would be), so its weights learn at the pace of the others."""
+    cfg = dataclasses.replace(base.cfg, obs_dim=base.cfg.obs_dim + 1, switch_steps=switch_steps)
+    pol = pm.FlowPolicy(cfg, base.vocab, base.instructions, np.r_[base.obs_mean.numpy(), mean],
+                        np.r_[base.obs_std.numpy(), std], base.info, base.act_mean, base.act_std)
+    sd = base.state_dict()
+    w = sd["obs_enc.0.weight"]
+    sd["obs_enc.0.weight"] = torch.cat([w, torch.zeros(w.shape[0], 1, dtype=w.dtype)], dim=1)
+    pol.load_state_dict(sd)
+    return pol
 
 
 def lr_at(step: int, a: Args) -> float:
@@ -273,8 +313,11 @@ def main(a: Args) -> int:
     torch.set_num_threads(a.threads)
     torch.use_deterministic_algorithms(True)
     specs = parse_data(a.data)
-    cfg0 = pm.ModelConfig(hidden=a.hidden, layers=a.layers)
-    feats, acts, cidx, pads, texts, ftext, infos = load_data(specs, cfg0.horizon, a.joint_vel)
+    if a.switch_steps and a.joint_vel:
+        raise cli.UserError("--switch-steps and --joint-vel: one at a time (both are trailing features)")
+    cfg0 = pm.ModelConfig(hidden=a.hidden, layers=a.layers, switch_steps=a.switch_steps)
+    feats, acts, cidx, pads, texts, ftext, infos = load_data(specs, cfg0.horizon, a.joint_vel, a.switch_steps,
+                                                             switch_sets(a.switch_data) if a.switch_data else None)
     apply_mix(infos, a.mix)
     sampler = Sampler(infos)
     probs = frame_probabilities([d["frames"] for d in infos], [frame_weight(d) for d in infos])
@@ -299,6 +342,11 @@ def main(a: Args) -> int:
                              "step": base.info.get("step")}
         except OSError as e:
             raise cli.UserError(f"--init: {e}") from None
+        if a.switch_steps and not base.cfg.switch_steps:
+            base = with_switch_input(base, a.switch_steps, float(mean[-1]), float(std[-1]))
+        elif base.cfg.switch_steps != a.switch_steps:
+            raise cli.UserError(f"--init {a.init} has switch_steps {base.cfg.switch_steps}: --switch-steps "
+                                f"{base.cfg.switch_steps} (a fine-tune keeps it)")
         if base.cfg.obs_dim != feats.shape[1] or base.cfg.action_dim != acts.shape[1] or \
                 (base.cfg.hidden, base.cfg.layers) != (a.hidden, a.layers):
             raise cli.UserError(f"--init {a.init}: obs_dim {base.cfg.obs_dim}, hidden {base.cfg.hidden}, "
@@ -326,8 +374,9 @@ def main(a: Args) -> int:
             scfg, files = pm.read_dir(str(states[-1]), STATE_FORMAT, STATE_VERSION)
         except pm.CheckpointError as e:
             raise cli.UserError(f"cannot resume: {e}") from None
+        defaults = asdict(Args())     # a state saved before an option existed ran with its default
         diff = sorted(k for k in set(train) | set(scfg["train"])
-                      if train.get(k) != scfg["train"].get(k))
+                      if train.get(k) != scfg["train"].get(k, defaults.get(k)))
         same = [{k: v for k, v in d.items() if k not in ("path", "oracle")} for d in scfg["datasets"]] == \
             [{k: v for k, v in d.items() if k not in ("path", "oracle")} for d in infos]
         same = same and (scfg.get("init") or {}).get("sha256") == (init_info or {}).get("sha256")
