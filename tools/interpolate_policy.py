@@ -15,11 +15,9 @@ reads provenance (steer_scores.oracle_of, results_index) sees it. Written atomic
 from __future__ import annotations
 
 import json
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import torch
 
 import cli
