@@ -55,6 +55,27 @@ def test_srbc_recipe_and_seed_flags_build_the_srbc_args(tmp_path):
     assert not out.exists()
 
 
+def test_lift_steps_serves_the_collection_and_is_part_of_the_configuration(tmp_path):
+    import srbc
+    out = tmp_path / "o"
+    q = resteer_loop.srbc_args(resteer_loop.resolve(resteer_loop.Args(preset="quick", out=str(out))), out, "sim")
+    assert q.lift_steps == 0 and "--lift-steps" not in srbc.policy_command(q, "ck")     # off in every preset
+    c = resteer_loop.resolve(resteer_loop.Args(preset="quick", out=str(out), lift_steps=8))
+    cmd = srbc.policy_command(resteer_loop.srbc_args(c, out, "sim"), "ck")
+    assert cmd[cmd.index("--lift-steps") + 1] == "8" and cmd[cmd.index("--checkpoint") + 1] == "ck"
+    with pytest.raises(UserError, match="--lift-steps"):
+        resteer_loop.Args(preset="quick", out=str(out), lift_steps=41).check()
+    smoke = resteer_loop.resolve(resteer_loop.Args(preset="smoke", out=str(out), lift_steps=8))
+    assert resteer_loop.srbc_args(smoke, out, "sim").lift_steps == 0      # the scripted expert collects there
+    # a run saved before the option existed ran without the lift: resuming it with one is refused
+    old = resteer_loop.resolve(resteer_loop.Args(preset="quick"))
+    del old["lift_steps"]
+    out.mkdir()
+    (out / "config.json").write_text(json.dumps(old))
+    with pytest.raises(UserError, match="another configuration"):
+        resteer_loop.main(resteer_loop.Args(preset="quick", out=str(out), lift_steps=8))
+
+
 def test_smoke_loop_end_to_end_then_rerun_skips_everything(tmp_path, capsys):
     out = tmp_path / "loop"
     args = resteer_loop.Args(preset="smoke", out=str(out))

@@ -89,6 +89,26 @@ def test_switch_data_limits_the_flag_to_listed_sets(tmp_path):
         train_bc.Args(data=f"{p}:1", out=str(tmp_path / "o"), switch_data="0").check()
 
 
+def test_switch_weight_draws_the_first_frames_after_a_switch_more_often(tmp_path):
+    switched(tmp_path / "d.rsd.zst")
+    p = str(tmp_path / "d.rsd.zst")
+    feats, *_, infos = train_bc.load_data([(p, 1.0), (p, 1.0)], 10, switch_steps=8, switch_only=[1])
+    within = train_bc.switch_emphasis(feats, infos, 5.0)
+    assert within[0] is None and set(np.unique(within[1])) == {1.0, 5.0}
+    assert train_bc.switch_emphasis(feats, infos, 1.0) is None
+    idx = train_bc.Sampler(infos, within)(np.random.default_rng(0), 200000)
+    half = len(feats) // 2
+    on = feats[half:, -1] > 0.5
+    first = np.bincount(idx[idx >= half] - half, minlength=half)
+    assert abs((idx < half).mean() - 0.5) < 0.01                 # the datasets' shares are kept
+    expect = 5 * on.sum() / (5 * on.sum() + (~on).sum())
+    assert abs(first[on].sum() / first.sum() - expect) < 0.01    # flagged frames x 5 within the set
+    plain = train_bc.Sampler(infos)
+    assert (plain(np.random.default_rng(1), 64) == train_bc.Sampler(infos, [None, None])(np.random.default_rng(1), 64)).all()
+    with pytest.raises(UserError, match="--switch-weight needs --switch-steps"):
+        train_bc.Args(data=f"{p}:1", out=str(tmp_path / "o"), switch_weight=4).check()
+
+
 def test_resumes_a_run_saved_before_the_switch_options(tmp_path):
     switched(tmp_path / "d.rsd.zst")
     kw = dict(data=f"{tmp_path / 'd.rsd.zst'}:1", out=str(tmp_path / "r"), steps=16, batch=16, warmup=2,

@@ -23,7 +23,9 @@ warm-up and seed as SRBC's fine-tune, no SRBC episode) · eval/cmi, and results.
 paired difference to it (extra steps alone raise a SteerGen policy not yet converged) · cast
 (CAST-style: the selected bridges cut to their first --snippet-frames frames, fine-tuned from base
 on demos:1,cast:3) · eval/cmi ·
-with --sg-random 1 also a random SteerGen subset of the same size (H3) · results (results.md:
+with --sg-random 1 also a random SteerGen subset of the same size (H3) · --lift-steps N serves every
+evaluation and the SRBC collection with tools/serve_policy.py's fixed release-and-lift for N steps after each
+switch (0 in every preset; docs/results/switch_lift.md) · results (results.md:
 scores ± SE, single-task success (j = i, k = 0), CMI, curves, figures, stage wall times, Pearson r of CMI vs
 steerability with a scatter plot). Base and SRBC are evaluated with --eval-repeats rollouts per
 cell, the side checkpoints (SteerGen, the control, CAST-style, random subset) with --side-repeats. A stage
@@ -81,7 +83,7 @@ QUICK = dict(tasks="all", per_task=10, hidden=256, layers=3, batch=256, base_ste
              # 3 training seeds); against SteerGen fine-tuned as long it helps only once SteerGen has converged
              # (docs/results/srbc_rounds.md, srbc_converged.md)
              srbc_band="0.1:0.9", srbc_attempts=20, srbc_batch=4, srbc_give_up=4, srbc_weights="1:3:4",
-             srbc_prefix="drop", steps_control=1)
+             srbc_prefix="drop", steps_control=1, lift_steps=0)
 PRESETS = {
     "smoke": dict(QUICK, tasks="open_middle_drawer,turn_on_stove", per_task=4, hidden=64, layers=2, batch=64,
                   base_steps=1500, ft_steps=300, srbc_steps=300, eval_quick=0, eval_sources="0,9", eval_targets="0,9",
@@ -108,6 +110,7 @@ ROWS = {"base": "base", "steergen": "+SteerGen", "srbc": "+SteerGen+SRBC",
 FULL_REPEAT_LABELS = ("base", "srbc")   # evaluated with --eval-repeats; the side checkpoints with --side-repeats
 # keys added after runs were published: an older run's config.json lacks them and resumes with the preset's value
 LATER_KEYS = ("steps_control",)
+LATER_VALUES = {"lift_steps": 0}   # keys an older run lacks and ran with this value
 CHOICES = dict(srbc_policy=("serve", "expert"), srbc_mix=("frame", "share"), srbc_init=("steergen", "base"),
                srbc_prefix=("keep", "drop"), srbc_order=("repeat", "config"))
 
@@ -161,6 +164,7 @@ class Args:
     srbc_prefix: str = ""          # SRBC episodes: keep the [0, k) source prefix or drop it (srbc --prefix)
     srbc_rounds: int = -1          # SRBC collect -> fine-tune rounds (srbc --rounds); the last round's is the row
     steps_control: int = -1        # 1: also the equal-steps control (SRBC's init, SRBC's steps, no SRBC set), evaluated
+    lift_steps: int = -1           # serve every evaluation and the SRBC collection with tools/serve_policy.py --lift-steps N (0 = off)
 
     def check(self) -> None:
         """The preset with its overrides, every value checked (nothing runs yet)."""
@@ -178,6 +182,7 @@ class Args:
         cli.choice("--eval-quick", c["eval_quick"], (0, 1))
         cli.choice("--sg-random", c["sg_random"], (0, 1))
         cli.choice("--steps-control", c["steps_control"], (0, 1))
+        cli.in_range("--lift-steps", c["lift_steps"], 0, 40)
         cli.task_list("--eval-sources", c["eval_sources"])
         cli.task_list("--eval-targets", c["eval_targets"])
         cli.slice_steps("--eval-steps", c["eval_steps"], below=c["step_limit"])
@@ -264,7 +269,8 @@ def srbc_args(c: dict, out: Path, sim_id: str) -> srbc.Args:
                      total=c["srbc_total"], train_steps=c["srbc_steps"],
                      train_lr=c["ft_lr"], train_warmup=min(200, c["srbc_steps"] // 5), train_batch=c["batch"],
                      step_limit=c["step_limit"], sims=sim_id, discover_s=1.0,
-                     policy=EXPERT if c["srbc_policy"] == "expert" else "serve")
+                     policy=EXPERT if c["srbc_policy"] == "expert" else "serve",
+                     lift_steps=c["lift_steps"] if c["srbc_policy"] == "serve" else 0)   # the expert needs no lift
 
 
 def control_args(c: dict, out: Path) -> srbc.Args:
@@ -359,7 +365,7 @@ class Loop:
 
         def run():
             url = self.bus()
-            pol = srbc.start_policy(srbc.Args(lcm_url=url), str(ckpt), d / "policy.log")
+            pol = srbc.start_policy(srbc.Args(lcm_url=url, lift_steps=c["lift_steps"]), str(ckpt), d / "policy.log")
             try:
                 evaluate.main(evaluate.Args(out=str(d), quick=bool(c["eval_quick"]), sources=c["eval_sources"],
                                             targets=c["eval_targets"], switch_steps=c["eval_steps"],
@@ -434,7 +440,9 @@ def report(loop: Loop, labels: list[str], link) -> str:
     srbc_recipe = (f"SRBC recipe: init {cfg['srbc_init']}, demos : bridges : SRBC weights {cfg['srbc_weights']} "
                    f"({'per-dataset shares' if cfg['srbc_mix'] == 'share' else 'per frame'}), prefix "
                    f"{cfg['srbc_prefix']}, {cfg['srbc_rounds']} round(s) of {cfg['srbc_steps']} steps; training "
-                   f"seed {cfg['seed']} (srbc seed {cfg['seed'] + 1}).")
+                   f"seed {cfg['seed']} (srbc seed {cfg['seed'] + 1})."
+                   + (f" Policies served with --lift-steps {cfg['lift_steps']} (every evaluation, a served SRBC collection)."
+                      if cfg["lift_steps"] else ""))
     lines = [f"# ReSteer loop results ({cfg['preset']} preset)", "", srbc_recipe, "",
              "Reproduce (inside the netns wrapper, see the Makefile):", "", "```", command(loop.args), "```", "",
              "| checkpoint | steerability (j != i) | incl. j = i | single-task (j = i, k = 0) | CMI (mean normalized) "
@@ -476,7 +484,7 @@ def main(args: Args) -> int:
     out = Path(args.out or f"runs/resteer_{args.preset}")
     out.mkdir(parents=True, exist_ok=True)
     saved = json.loads((out / "config.json").read_text()) if (out / "config.json").exists() else None
-    if saved is not None and {**{k: cfg[k] for k in LATER_KEYS}, **saved} != cfg:
+    if saved is not None and {**{k: cfg[k] for k in LATER_KEYS}, **LATER_VALUES, **saved} != cfg:
         raise UserError(f"{out} holds a ReSteer run with another configuration; use another --out")
     write_json(out / "config.json", cfg)
     loop, c = Loop(args, cfg, out), cfg

@@ -20,7 +20,8 @@
    successes with the smallest repeat indices. The kept set is a pure function of the per-key outcomes, which
    are deterministic (layout seed from the key and seed + round in the srbc namespace of
    tools/seeds.py, disjoint from every evaluation's; policy noise per state). --collect-noise above
-   the evaluated 0.5 explores: the collecting policy samples farther from its mode.
+   the evaluated 0.5 explores: the collecting policy samples farther from its mode; --lift-steps N
+   serves it with tools/serve_policy.py's fixed release-and-lift for N steps after each switch.
 3. Label: a kept episode's frames carry their observation's instruction, i.e. [0, k) the source
    and [k, T) the target (checked); dataset source tag `srbc`. --prefix drop keeps only [k, T):
    re-learning the policy's own [0, k) at weight 15 round after round amplifies its drift (it
@@ -73,7 +74,7 @@ ROOT = Path(__file__).resolve().parents[1]
 FORMAT_VERSION = 1
 RUNTIME = ("lcm_url", "sims", "discover_s", "stop_after", "rounds")   # do not change any result
 # options added later: left out of config.json at these values (earlier runs resume)
-LATER_DEFAULTS = {"cameras": "", "order": "config", "give_up": 0, "collect_noise": 0.5, "plain": False}
+LATER_DEFAULTS = {"cameras": "", "order": "config", "give_up": 0, "collect_noise": 0.5, "plain": False, "lift_steps": 0}
 POOLS = ("eval", "cmi")
 
 
@@ -104,6 +105,7 @@ class Args:
     init: str = ""                 # policy checkpoint fine-tuned in round 0 (the SteerGen policy)
     collect_checkpoint: str = ""   # round 0's collecting policy ("" = --init); later rounds: the previous result
     collect_noise: float = 0.5     # --policy serve: flow noise scale of the collecting policy (0.5 = as evaluated; higher explores)
+    lift_steps: int = 0            # --policy serve: tools/serve_policy.py --lift-steps N, a fixed release-and-lift for N steps after each switch (0 = off)
     policy: str = "serve"          # serve: start tools/serve_policy.py per round; bus: the one already running (1 round); or a command with {checkpoint} {lcm_url}
     train_data: str = "data/demos.rsd.zst:1,results/steergen/steergen.rsd.zst:3"  # co-training datasets PATH:WEIGHT,...
     srbc_weight: float = 15.0      # co-training weight of the SRBC set (demos : SteerGen : SRBC = 1 : 3 : 15)
@@ -133,8 +135,11 @@ class Args:
         if not self.policy:
             raise UserError("--policy: serve, bus or a command")
         cli.in_range("--collect-noise", self.collect_noise, 0.0, 4.0)
+        cli.in_range("--lift-steps", self.lift_steps, 0, 40)
         if self.collect_noise != 0.5 and self.policy != "serve":
             raise UserError("--collect-noise sets the noise of the policy srbc serves: it needs --policy serve")
+        if self.lift_steps and self.policy != "serve":
+            raise UserError("--lift-steps sets the lift of the policy srbc serves: it needs --policy serve")
         if self.policy == "bus" and self.rounds > 1:
             raise UserError("--policy bus serves one fixed policy: use serve (or a command) for --rounds > 1")
         if not (self.eval or self.cmi):
@@ -297,17 +302,21 @@ def select(args: Args) -> dict:
 
 
 # ---------------------------------------------------------------------------- 2. collection
+def policy_command(args: Args, checkpoint: str) -> list[str]:
+    """The policy process's command line (--policy serve or a command template) for this checkpoint."""
+    if args.policy != "serve":
+        return shlex.split(args.policy.format(checkpoint=checkpoint, lcm_url=args.lcm_url, python=sys.executable))
+    cmd = [sys.executable, str(ROOT / "tools" / "serve_policy.py"), "--checkpoint", checkpoint,
+           "--lcm-url", args.lcm_url, "--gather-ms", "10", "--noise-scale", repr(args.collect_noise)]
+    return cmd + (["--lift-steps", str(args.lift_steps)] if args.lift_steps else [])
+
+
 def start_policy(args: Args, checkpoint: str, log: Path):
     """The round's policy process (None for --policy bus), once it says it is serving."""
     if args.policy == "bus":
         return None
     # the process runs in the repository root; a run directory means its policy/
-    checkpoint = str(Path(cli.checkpoint("--collect-checkpoint", checkpoint)).resolve())
-    if args.policy == "serve":
-        cmd = [sys.executable, str(ROOT / "tools" / "serve_policy.py"), "--checkpoint", checkpoint,
-               "--lcm-url", args.lcm_url, "--gather-ms", "10", "--noise-scale", repr(args.collect_noise)]
-    else:
-        cmd = shlex.split(args.policy.format(checkpoint=checkpoint, lcm_url=args.lcm_url, python=sys.executable))
+    cmd = policy_command(args, str(Path(cli.checkpoint("--collect-checkpoint", checkpoint)).resolve()))
     log.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "w") as lf:
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=lf, cwd=ROOT)

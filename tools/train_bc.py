@@ -25,6 +25,8 @@ weight hash are recorded in the new policy's config ("init"); its size must be g
 (policy/model.py switch_feature; a frame's instruction step is its episode's first step, so bridges and
 SRBC sets, which start at their switch, have it on for N frames, demonstrations never); an --init without
 it gets a zero-weight input column (step 0 is still that policy), normalised with the training mix's stats.
+--switch-weight X draws the frames with it on X times as often as the rest of their dataset (the
+dataset's share is kept): the first frames after a switch are the ones that must learn to react.
 Each training set's path, sha256, frames and weight go into the config ("datasets"), with "oracle"
 when the set was made with one (steer_scores.dataset_oracle: SteerGen's bridges are simulator state),
 so results stay labelled after the file moves.
@@ -80,6 +82,7 @@ class Args:
     act_norm: bool = True       # normalise each action dimension to zero mean / unit std
     switch_steps: int = 0       # > 0: the policy also sees whether the instruction changed fewer than this many steps ago (ModelConfig.switch_steps; a frame's instruction step is its episode's first step); an --init without it gets a zero input column
     switch_data: str = ""       # with --switch-steps: 0-based indices (in --data order) of the datasets whose switches set the feature, e.g. "4" ("" = all; the others' frames get 0)
+    switch_weight: float = 1.0  # with --switch-steps: a frame with the feature on is this many times as likely as the other frames of its dataset (the dataset's share is kept)
     init: str = ""              # fine-tune: start from this policy checkpoint (its weights, vocabulary, normalization; --hidden/--layers must be its size)
     seed: int = 0               # seed of the init, frame order, noise and flow times
     threads: int = 1            # torch threads (part of the result: fixed for determinism)
@@ -104,6 +107,9 @@ class Args:
         cli.in_range("--min-lr-ratio", self.min_lr_ratio, 0, 1)
         cli.in_range("--ema", self.ema, 0, 1)
         cli.in_range("--switch-steps", self.switch_steps, 0, 1000)
+        cli.in_range("--switch-weight", self.switch_weight, 0.01, 1000)
+        if self.switch_weight != 1 and not self.switch_steps:
+            raise cli.UserError("--switch-weight needs --switch-steps")
         n = len(parse_data(self.data))
         if self.switch_data and (not self.switch_steps or any(i not in range(n) for i in switch_sets(self.switch_data))):
             raise cli.UserError(f"--switch-data {self.switch_data!r}: needs --switch-steps and indices 0..{n - 1} of --data")
@@ -217,18 +223,37 @@ def load_data(specs, horizon: int, joint_vel: bool = False, switch_steps: int = 
 
 
 class Sampler:
-    """i.i.d. frames: dataset i with probability w_i N_i / sum w_j N_j, then uniform in it."""
+    """i.i.d. frames: dataset i with probability w_i N_i / sum w_j N_j, then uniform in it, or, for
+    a dataset given per-frame weights (within), in proportion to them."""
 
-    def __init__(self, infos):
+    def __init__(self, infos, within=None):
         n = np.array([d["frames"] for d in infos], np.float64)
         share = frame_probabilities(n, [frame_weight(d) for d in infos]) * n
         self.cdf, self.n = np.cumsum(share), n.astype(np.int64)
         self.off = np.r_[0, np.cumsum(self.n)[:-1]]
+        self.within = [None if w is None else np.cumsum(w / w.sum()) for w in (within or [None] * len(n))]
 
     def __call__(self, rng: np.random.Generator, b: int) -> np.ndarray:
         d = np.minimum(np.searchsorted(self.cdf, rng.random(b) * self.cdf[-1], side="right"),
                        len(self.n) - 1)
-        return self.off[d] + np.minimum((rng.random(b) * self.n[d]).astype(np.int64), self.n[d] - 1)
+        u = rng.random(b)
+        i = np.minimum((u * self.n[d]).astype(np.int64), self.n[d] - 1)
+        for k, c in enumerate(self.within):
+            if c is not None and (d == k).any():      # the same draw, through that dataset's weights
+                i[d == k] = np.minimum(np.searchsorted(c, u[d == k], side="right"), self.n[k] - 1)
+        return self.off[d] + i
+
+
+def switch_emphasis(feats, infos, weight: float):
+    """Sampler's per-frame weights: weight on frames whose switch feature (the last column) is on,
+    1 elsewhere, for the datasets that have such frames (None for the others, and for weight 1)."""
+    if weight == 1:
+        return None
+    off, out = np.r_[0, np.cumsum([d["frames"] for d in infos])], []
+    for k in range(len(infos)):
+        on = feats[off[k]:off[k + 1], -1] > 0.5
+        out.append(np.where(on, weight, 1.0) if on.any() else None)
+    return out
 
 
 def with_switch_input(base: pm.FlowPolicy, switch_steps: int, mean: float, std: float) -> pm.FlowPolicy:
@@ -319,7 +344,7 @@ def main(a: Args) -> int:
     feats, acts, cidx, pads, texts, ftext, infos = load_data(specs, cfg0.horizon, a.joint_vel, a.switch_steps,
                                                              switch_sets(a.switch_data) if a.switch_data else None)
     apply_mix(infos, a.mix)
-    sampler = Sampler(infos)
+    sampler = Sampler(infos, switch_emphasis(feats, infos, a.switch_weight) if a.switch_steps else None)
     probs = frame_probabilities([d["frames"] for d in infos], [frame_weight(d) for d in infos])
     wf = np.repeat(probs, [d["frames"] for d in infos])[:, None]    # stats of the training mix
     mean = (wf * feats).sum(0) / wf.sum()
