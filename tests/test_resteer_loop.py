@@ -65,6 +65,10 @@ def test_lift_steps_serves_the_collection_and_is_part_of_the_configuration(tmp_p
     assert cmd[cmd.index("--lift-steps") + 1] == "8" and cmd[cmd.index("--checkpoint") + 1] == "ck"
     with pytest.raises(UserError, match="--lift-steps"):
         resteer_loop.Args(preset="quick", out=str(out), lift_steps=41).check()
+    for policy, lift in (("bus", 8), ("serve", 41)):     # srbc.py itself: serve only, at most 40 steps
+        with pytest.raises(UserError, match="--lift-steps"):
+            srbc.Args(out=str(out), eval=str(resteer_loop.ROOT / "docs/results/quick/SteerGen_more20k_s0"),
+                      init=str(resteer_loop.ROOT / "ckpt/base/policy"), policy=policy, lift_steps=lift).check()
     smoke = resteer_loop.resolve(resteer_loop.Args(preset="smoke", out=str(out), lift_steps=8))
     assert resteer_loop.srbc_args(smoke, out, "sim").lift_steps == 0      # the scripted expert collects there
     # a run saved before the option existed ran without the lift: resuming it with one is refused
