@@ -108,9 +108,9 @@ ROWS = {"base": "base", "steergen": "+SteerGen", "srbc": "+SteerGen+SRBC",
         "control": "equal-steps control (no SRBC set)", "cast": "CAST-style",
         "steergen_random": "+SteerGen (random subset)"}
 FULL_REPEAT_LABELS = ("base", "srbc")   # evaluated with --eval-repeats; the side checkpoints with --side-repeats
-# keys added after runs were published: an older run's config.json lacks them and resumes with the preset's value
-LATER_KEYS = ("steps_control",)
-LATER_VALUES = {"lift_steps": 0}   # keys an older run lacks and ran with this value
+# keys added after runs were published: an older run's config.json lacks them and resumes with this value
+# (None: the preset's)
+LATER_KEYS = {"steps_control": None, "lift_steps": 0}
 CHOICES = dict(srbc_policy=("serve", "expert"), srbc_mix=("frame", "share"), srbc_init=("steergen", "base"),
                srbc_prefix=("keep", "drop"), srbc_order=("repeat", "config"))
 
@@ -484,7 +484,7 @@ def main(args: Args) -> int:
     out = Path(args.out or f"runs/resteer_{args.preset}")
     out.mkdir(parents=True, exist_ok=True)
     saved = json.loads((out / "config.json").read_text()) if (out / "config.json").exists() else None
-    if saved is not None and {**{k: cfg[k] for k in LATER_KEYS}, **LATER_VALUES, **saved} != cfg:
+    if saved is not None and {**{k: cfg[k] if v is None else v for k, v in LATER_KEYS.items()}, **saved} != cfg:
         raise UserError(f"{out} holds a ReSteer run with another configuration; use another --out")
     write_json(out / "config.json", cfg)
     loop, c = Loop(args, cfg, out), cfg

@@ -239,8 +239,9 @@ class Sampler:
         u = rng.random(b)
         i = np.minimum((u * self.n[d]).astype(np.int64), self.n[d] - 1)
         for k, c in enumerate(self.within):
-            if c is not None and (d == k).any():      # the same draw, through that dataset's weights
-                i[d == k] = np.minimum(np.searchsorted(c, u[d == k], side="right"), self.n[k] - 1)
+            if c is not None:      # the same draw, through that dataset's weights
+                m = d == k
+                i[m] = np.minimum(np.searchsorted(c, u[m], side="right"), self.n[k] - 1)
         return self.off[d] + i
 
 
