@@ -119,3 +119,25 @@ def test_progress_lines_end_with_newline_off_a_terminal():
         p(f"x: {n}/5")
     p.done()
     assert buf.getvalue() == "x: 0/5\nx: 4/5\n"
+
+
+def test_switched_checkpoint_answers_after_the_switch_only(tmp_path, capsys):
+    """--switched-checkpoints: k = 0 rollouts (no switch) are the base's record for record; after a switch the
+    other checkpoint acts, and the summary names both (an [oracle] one makes the pair [oracle])."""
+    ck, after = str(ROOT / "ckpt" / "base" / "policy"), "ckpt/resteer_conv_w4_s0/policy"
+    args = compare_policies.Args(checkpoints=f"{ck},{ck}", labels="base,gate", switched_checkpoints="," + after,
+                                 out=str(tmp_path), sources="3", targets="3,4", envs=4)
+    assert compare_policies.main(args) == 0
+    assert "| gate [oracle] |" in capsys.readouterr().out.splitlines()[0]
+    runs = {x: {(r["source"], r["target"], r["k"], r["repeat"]): (r["success"], r["steps"], r["first_success_step"])
+                for r in map(json.loads, (tmp_path / x / "rollouts.jsonl").read_text().splitlines())}
+            for x in ("base", "gate")}
+    assert runs["base"].keys() == runs["gate"].keys() and len(runs["base"]) == 10
+    assert all(runs["base"][c] == runs["gate"][c] for c in runs["base"] if c[2] == 0)
+    assert any(runs["base"][c] != runs["gate"][c] for c in runs["base"] if c[2] > 0)
+    pol = json.loads((tmp_path / "gate" / "summary.json").read_text())["provenance"]["policy"]
+    assert pol["checkpoint"].endswith(f'{{"switched_checkpoint":"{after}","switched_sha256":"'
+                                      + __import__("cli").weights_sha256(after) + '"}')
+    with pytest.raises(UserError, match="--switched-checkpoints"):
+        compare_policies.Args(checkpoints=f"{ck},{ck}", labels="a,b", switched_checkpoints=after,
+                              out=str(tmp_path)).check()

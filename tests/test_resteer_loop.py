@@ -80,6 +80,29 @@ def test_lift_steps_serves_the_collection_and_is_part_of_the_configuration(tmp_p
         resteer_loop.main(resteer_loop.Args(preset="quick", out=str(out), lift_steps=8))
 
 
+def test_base_before_switch_serves_the_base_until_the_switch_in_evaluations_only(tmp_path):
+    import srbc
+    out = tmp_path / "o"
+    q = resteer_loop.resolve(resteer_loop.Args(preset="quick", out=str(out)))
+    assert "--switched-checkpoint" not in srbc.policy_command(resteer_loop.eval_policy(q, "u", out, "srbc"), "ck")
+    c = resteer_loop.resolve(resteer_loop.Args(preset="quick", out=str(out), base_before_switch=1, lift_steps=8))
+    cmd = srbc.policy_command(resteer_loop.eval_policy(c, "u", out, "srbc"), "ck")
+    assert cmd[cmd.index("--checkpoint") + 1] == str((out / "base" / "policy").resolve())
+    assert cmd[cmd.index("--switched-checkpoint") + 1] == "ck" and cmd[cmd.index("--lift-steps") + 1] == "8"
+    assert cmd[cmd.index("--lcm-url") + 1] == "u"
+    base = srbc.policy_command(resteer_loop.eval_policy(c, "u", out, "base"), "ck")
+    assert "--switched-checkpoint" not in base and base[base.index("--checkpoint") + 1] == "ck"   # the base alone
+    assert "--switched-checkpoint" not in srbc.policy_command(resteer_loop.srbc_args(c, out, "sim"), "ck")  # collection
+    with pytest.raises(UserError, match="--base-before-switch"):
+        resteer_loop.Args(preset="quick", out=str(out), base_before_switch=2).check()
+    old = resteer_loop.resolve(resteer_loop.Args(preset="quick"))   # a run saved before the option: ran without it
+    del old["base_before_switch"]
+    out.mkdir()
+    (out / "config.json").write_text(json.dumps(old))
+    with pytest.raises(UserError, match="another configuration"):
+        resteer_loop.main(resteer_loop.Args(preset="quick", out=str(out), base_before_switch=1))
+
+
 def test_smoke_loop_end_to_end_then_rerun_skips_everything(tmp_path, capsys):
     out = tmp_path / "loop"
     args = resteer_loop.Args(preset="smoke", out=str(out))

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import results_index
 import steer_scores
-from eval_provenance import lift_of
+from eval_provenance import lift_of, switched_of
 
 ROOT = Path(__file__).resolve().parent.parent
 NUMBER = re.compile(r"(?<![\d.])[01]\.\d{2,3}(?![\d])")
@@ -62,7 +62,9 @@ def test_every_result_number_in_the_readme_and_results_page_is_indexed():
 
 def test_oracle_results_are_labelled():
     for e in results_index.load()["results"]:
-        assert e["oracle"] == bool(steer_scores.oracle_of(str(ROOT / e["checkpoint"]))), e["label"]
+        after = e.get("switched_checkpoint")   # served with --switched-checkpoint: either one's oracle counts
+        assert e["oracle"] == bool(steer_scores.oracle_of(str(ROOT / e["checkpoint"]))
+                                   or (after and steer_scores.oracle_of(str(ROOT / after)))), e["label"]
     assert "[oracle]" in (ROOT / "docs" / "results.md").read_text()
 
 
@@ -77,7 +79,8 @@ def summary_groups(paths) -> dict:
         key = (pol["weights_sha256"], prov["protocol"], tuple(c.get("switch_steps") or ()), c.get("single_task"),
                c.get("sources"), c.get("targets"), c.get("cells"), c.get("step_limit"), prov["seed"],
                c.get("layout_purpose", "eval"), pol.get("noise_scale"), pol.get("n_execute"),
-               lift_of(pol.get("checkpoint", ""))[1])   # served with --lift-steps: another policy
+               lift_of(pol.get("checkpoint", ""))[1],    # served with --lift-steps: another policy
+               switched_of(pol.get("checkpoint", ""))[1])   # or with --switched-checkpoint
         scores = (results_index.finite(s["steerability_score"]), s["single_task_success"], s["num_rollouts"],
                   steer_scores.cell_rates(s))
         groups.setdefault(key, []).append((str(p), scores))

@@ -44,6 +44,7 @@ class Args:
     single_task: int = 0           # instead of a grid: this many plain rollouts (k = 0) per task
     noise_scale: float = -1.0      # policy sampling noise scale (-1: serve_policy.py's default)
     lift_steps: int = 0            # serve_policy.py --lift-steps: a fixed lift for this many steps after each switch (0 = off)
+    switched_checkpoints: str = ""  # comma list paired with --checkpoints: serve_policy.py --switched-checkpoint of each ("" or empty entries = none)
     envs: int = 16                 # envs of the private sim daemon
     threads: int = 2               # physics threads of the private sim daemon
     lcm_url: str = ""              # use the sims on this bus ("" = start a private daemon)
@@ -61,6 +62,10 @@ class Args:
             raise UserError(f"--labels {self.labels}: labels must differ")
         for c in ckpts:
             cli.checkpoint("--checkpoints", c)
+        switched = switched_list(self.switched_checkpoints, len(ckpts))
+        for c in switched:
+            if c:
+                cli.checkpoint("--switched-checkpoints", c)
         cli.out_dir("--out", self.out)
         if self.noise_scale != -1:
             cli.nonneg("--noise-scale", self.noise_scale)
@@ -74,6 +79,17 @@ class Args:
         shards.parse("--shard", self.shard)
         if self.private_port:
             cli.in_range("--private-port", self.private_port, 1024, 65535)
+
+
+def switched_list(spec: str, n: int) -> list[str]:
+    """--switched-checkpoints: one entry per checkpoint ("" = that one answers throughout)."""
+    if not spec:
+        return [""] * n
+    out = spec.split(",")
+    if len(out) != n:
+        raise UserError(f"--switched-checkpoints ({len(out)}) and --checkpoints ({n}) must pair up "
+                        "(an empty entry: no switched checkpoint for that one)")
+    return out
 
 
 def wait_policy(proc: subprocess.Popen, log: Path, timeout_s: float = 180.0) -> None:
@@ -96,6 +112,7 @@ def main(args: Args) -> int:
         raise UserError(f"--checkpoints ({len(ckpts)}) and --labels ({len(labels)}) must pair up")
     for c in ckpts:
         cli.checkpoint("--checkpoints", c)   # serve_policy.py resolves a run directory to its policy/ too
+    switched = switched_list(args.switched_checkpoints, len(ckpts))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     url, sim = args.lcm_url, None
@@ -106,12 +123,13 @@ def main(args: Args) -> int:
         sim = procs.start_sim(url, sim_id=sim_id, envs=args.envs, threads=args.threads, stderr=subprocess.DEVNULL)
     summaries = []
     try:
-        for ckpt, label in zip(ckpts, labels):
+        for ckpt, label, after in zip(ckpts, labels, switched):
             d = out / label
             d.mkdir(parents=True, exist_ok=True)
             log = d / "policy.log"
             extra = ["--noise-scale", args.noise_scale] if args.noise_scale >= 0 else []
             extra += ["--lift-steps", args.lift_steps] if args.lift_steps else []
+            extra += ["--switched-checkpoint", after] if after else []
             with open(log, "w") as lf:
                 pol = procs.start_policy(url, ckpt, gather_ms=10, extra=extra, stdout=subprocess.DEVNULL, stderr=lf)
             try:
@@ -131,7 +149,8 @@ def main(args: Args) -> int:
         print(f"compare: shard {args.shard} done: {', '.join(str(out / x) for x in labels)}; join the shards with "
               f"tools/merge_eval.py", file=sys.stderr)
         return 0
-    oracles = [steer_scores.oracle_of(cli.checkpoint("--checkpoints", c)) for c in ckpts]
+    oracles = [steer_scores.oracle_of(cli.checkpoint("--checkpoints", c))
+               or (steer_scores.oracle_of(cli.checkpoint("--checkpoints", a)) if a else "") for c, a in zip(ckpts, switched)]
     rates = [steer_scores.cell_rates(s, str(out / x / "summary.json")) for s, x in zip(summaries, labels)]
     shown, notes = steer_scores.oracle_labels(labels, oracles)
     for s, x, lab in zip(summaries, labels, shown):   # evaluate.py drew them without the [oracle] label

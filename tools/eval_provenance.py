@@ -24,18 +24,35 @@ POLICY_FIELDS = ("policy_id", "backend", "checkpoint", "weights_sha256", "noise_
 IDENTITY = ("weights_sha256", "backend", "checkpoint", "noise_scale", "n_execute", "seed")   # "the same policy"
 
 
-def lift_of(checkpoint: str) -> tuple[str, int]:
-    """(checkpoint path, lift steps) of an announced local checkpoint: serve_policy.py --lift-steps N
-    announces it as 'PATH {"lift_steps":N}' (0: no lift)."""
+SERVING_KEYS = ("lift_steps", "switched_checkpoint", "switched_sha256")   # serve_policy.py's options, announced
+
+
+def serving_of(checkpoint: str) -> tuple[str, dict]:
+    """(checkpoint path, serving options) of an announced local checkpoint: serve_policy.py announces
+    --lift-steps N and --switched-checkpoint DIR as 'PATH {"lift_steps":N,"switched_checkpoint":DIR,
+    "switched_sha256":...}' ({}: none; a tail with other keys is not ours, e.g. a --policy's arguments)."""
     path, sep, tail = (checkpoint or "").rpartition(" {")
     if sep:
         try:
-            n = json.loads("{" + tail).get("lift_steps")
-        except (ValueError, AttributeError):
-            n = None
-        if isinstance(n, int) and n > 0:
-            return path, n
-    return checkpoint, 0
+            opts = json.loads("{" + tail)
+        except ValueError:
+            opts = None
+        if isinstance(opts, dict) and opts and set(opts) <= set(SERVING_KEYS):
+            return path, opts
+    return checkpoint, {}
+
+
+def lift_of(checkpoint: str) -> tuple[str, int]:
+    """(checkpoint path, lift steps) of an announced local checkpoint (0: no lift)."""
+    path, opts = serving_of(checkpoint)
+    n = opts.get("lift_steps")
+    return path, n if isinstance(n, int) and n > 0 else 0
+
+
+def switched_of(checkpoint: str) -> tuple[str, str]:
+    """(switched checkpoint, its weights sha256) of an announcement with --switched-checkpoint, else ("", "")."""
+    opts = serving_of(checkpoint)[1]
+    return str(opts.get("switched_checkpoint") or ""), str(opts.get("switched_sha256") or "")
 
 
 def policy_dict(m) -> dict:

@@ -25,7 +25,9 @@ paired difference to it (extra steps alone raise a SteerGen policy not yet conve
 on demos:1,cast:3) · eval/cmi ·
 with --sg-random 1 also a random SteerGen subset of the same size (H3) · --lift-steps N serves every
 evaluation and the SRBC collection with tools/serve_policy.py's fixed release-and-lift for N steps after each
-switch (0 in every preset; docs/results/switch_lift.md) · results (results.md:
+switch (0 in every preset; docs/results/switch_lift.md) · --base-before-switch 1 serves every evaluation
+but the base's with the base until the switch and the stage's checkpoint after it (serve_policy.py
+--switched-checkpoint: plain rollouts are the base's; 0 in every preset; docs/results/full_protocol.md) · results (results.md:
 scores ± SE, single-task success (j = i, k = 0), CMI, curves, figures, stage wall times, Pearson r of CMI vs
 steerability with a scatter plot). Base and SRBC are evaluated with --eval-repeats rollouts per
 cell, the side checkpoints (SteerGen, the control, CAST-style, random subset) with --side-repeats. A stage
@@ -83,7 +85,7 @@ QUICK = dict(tasks="all", per_task=10, hidden=256, layers=3, batch=256, base_ste
              # 3 training seeds); against SteerGen fine-tuned as long it helps only once SteerGen has converged
              # (docs/results/srbc_rounds.md, srbc_converged.md)
              srbc_band="0.1:0.9", srbc_attempts=20, srbc_batch=4, srbc_give_up=4, srbc_weights="1:3:4",
-             srbc_prefix="drop", steps_control=1, lift_steps=0)
+             srbc_prefix="drop", steps_control=1, lift_steps=0, base_before_switch=0)
 PRESETS = {
     "smoke": dict(QUICK, tasks="open_middle_drawer,turn_on_stove", per_task=4, hidden=64, layers=2, batch=64,
                   base_steps=1500, ft_steps=300, srbc_steps=300, eval_quick=0, eval_sources="0,9", eval_targets="0,9",
@@ -110,7 +112,7 @@ ROWS = {"base": "base", "steergen": "+SteerGen", "srbc": "+SteerGen+SRBC",
 FULL_REPEAT_LABELS = ("base", "srbc")   # evaluated with --eval-repeats; the side checkpoints with --side-repeats
 # keys added after runs were published: an older run's config.json lacks them and resumes with this value
 # (None: the preset's)
-LATER_KEYS = {"steps_control": None, "lift_steps": 0}
+LATER_KEYS = {"steps_control": None, "lift_steps": 0, "base_before_switch": 0}
 CHOICES = dict(srbc_policy=("serve", "expert"), srbc_mix=("frame", "share"), srbc_init=("steergen", "base"),
                srbc_prefix=("keep", "drop"), srbc_order=("repeat", "config"))
 
@@ -165,6 +167,7 @@ class Args:
     srbc_rounds: int = -1          # SRBC collect -> fine-tune rounds (srbc --rounds); the last round's is the row
     steps_control: int = -1        # 1: also the equal-steps control (SRBC's init, SRBC's steps, no SRBC set), evaluated
     lift_steps: int = -1           # serve every evaluation and the SRBC collection with tools/serve_policy.py --lift-steps N (0 = off)
+    base_before_switch: int = -1   # 1: every evaluation but the base's serves the base until the switch, its checkpoint after (serve_policy.py --switched-checkpoint; 0 = off)
 
     def check(self) -> None:
         """The preset with its overrides, every value checked (nothing runs yet)."""
@@ -183,6 +186,7 @@ class Args:
         cli.choice("--sg-random", c["sg_random"], (0, 1))
         cli.choice("--steps-control", c["steps_control"], (0, 1))
         cli.in_range("--lift-steps", c["lift_steps"], 0, 40)
+        cli.choice("--base-before-switch", c["base_before_switch"], (0, 1))
         cli.task_list("--eval-sources", c["eval_sources"])
         cli.task_list("--eval-targets", c["eval_targets"])
         cli.slice_steps("--eval-steps", c["eval_steps"], below=c["step_limit"])
@@ -271,6 +275,17 @@ def srbc_args(c: dict, out: Path, sim_id: str) -> srbc.Args:
                      step_limit=c["step_limit"], sims=sim_id, discover_s=1.0,
                      policy=EXPERT if c["srbc_policy"] == "expert" else "serve",
                      lift_steps=c["lift_steps"] if c["srbc_policy"] == "serve" else 0)   # the expert needs no lift
+
+
+def eval_policy(c: dict, url: str, out: Path, label: str) -> srbc.Args:
+    """How an evaluation's policy is served: with the lift, and with --base-before-switch the base answering
+    until the switch (the stage's checkpoint after it)."""
+    if not c["base_before_switch"] or label == "base":
+        return srbc.Args(lcm_url=url, lift_steps=c["lift_steps"])
+    base = shlex.quote(str((out / "base" / "policy").resolve()))
+    return srbc.Args(lcm_url=url, policy="{python} tools/serve_policy.py --checkpoint " + base
+                     + " --switched-checkpoint {checkpoint} --lcm-url {lcm_url} --gather-ms 10 --noise-scale 0.5"
+                     + (f" --lift-steps {c['lift_steps']}" if c["lift_steps"] else ""))
 
 
 def control_args(c: dict, out: Path) -> srbc.Args:
@@ -365,7 +380,7 @@ class Loop:
 
         def run():
             url = self.bus()
-            pol = srbc.start_policy(srbc.Args(lcm_url=url, lift_steps=c["lift_steps"]), str(ckpt), d / "policy.log")
+            pol = srbc.start_policy(eval_policy(c, url, self.out, label), str(ckpt), d / "policy.log")
             try:
                 evaluate.main(evaluate.Args(out=str(d), quick=bool(c["eval_quick"]), sources=c["eval_sources"],
                                             targets=c["eval_targets"], switch_steps=c["eval_steps"],
@@ -442,7 +457,9 @@ def report(loop: Loop, labels: list[str], link) -> str:
                    f"{cfg['srbc_prefix']}, {cfg['srbc_rounds']} round(s) of {cfg['srbc_steps']} steps; training "
                    f"seed {cfg['seed']} (srbc seed {cfg['seed'] + 1})."
                    + (f" Policies served with --lift-steps {cfg['lift_steps']} (every evaluation, a served SRBC collection)."
-                      if cfg["lift_steps"] else ""))
+                      if cfg["lift_steps"] else "")
+                   + (" Every evaluation but the base's served the base until the switch and its checkpoint after it "
+                      "(--base-before-switch: plain rollouts are the base's)." if cfg["base_before_switch"] else ""))
     lines = [f"# ReSteer loop results ({cfg['preset']} preset)", "", srbc_recipe, "",
              "Reproduce (inside the netns wrapper, see the Makefile):", "", "```", command(loop.args), "```", "",
              "| checkpoint | steerability (j != i) | incl. j = i | single-task (j = i, k = 0) | CMI (mean normalized) "

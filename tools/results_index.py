@@ -13,8 +13,10 @@ DIR/rollouts.jsonl (compressed) under docs/results/<protocol>/<label>/ and recor
 the summary's provenance (`--checkpoint` names where the measured weights are kept if they moved);
 `check` fails (exit 1) if a file or the checkpoint is missing, a summary's policy sha256
 differs from the entry's or from the checkpoint's weights, the rollouts do not give the summary's
-count, or two entries of one checkpoint, protocol and grid, seed, noise scale and lift (serve_policy.py
---lift-steps, recorded as the entry's lift_steps) disagree (steerability or single-task success).
+count, or two entries of one checkpoint, protocol and grid, seed, noise scale and serving (serve_policy.py
+--lift-steps and --switched-checkpoint, recorded as the entry's lift_steps, switched_checkpoint and
+switched_sha256; the switched checkpoint's weights are checked too) disagree (steerability or
+single-task success). An entry served with a switched checkpoint is [oracle] if either checkpoint is.
 
 Over training seeds: `add --group NAME --train-seed N` marks an entry as training seed N of a
 method (entries without them, as all older ones, are single results). `table` then appends an "Over
@@ -39,7 +41,7 @@ import zstandard
 
 import cli
 from cli import UserError
-from eval_provenance import lift_of
+from eval_provenance import lift_of, switched_of
 
 ROOT = Path(__file__).resolve().parents[1]
 INDEX = ROOT / "docs" / "results" / "index.json"
@@ -94,8 +96,13 @@ def add(args) -> int:
         if cli.weights_sha256(cli.checkpoint("--checkpoint", args.checkpoint)) != policy["weights_sha256"]:
             raise UserError(f"--checkpoint {args.checkpoint}: not the weights {src}/summary.json measured")
         checkpoint = args.checkpoint
+    switched, switched_sha = switched_of(policy["checkpoint"])   # --switched-checkpoint: answered after a switch
+    switched = args.switched_checkpoint or switched               # kept elsewhere (e.g. ckpt/NAME/policy)
+    if switched and (not (ROOT / switched).exists() or cli.weights_sha256(str(ROOT / switched)) != switched_sha):
+        raise UserError(f"{src}/summary.json: its switched checkpoint {switched} is not here with the weights measured")
     import steer_scores
-    oracle = steer_scores.oracle_of(checkpoint) if args.oracle is None else args.oracle
+    oracle = (steer_scores.oracle_of(checkpoint) or (steer_scores.oracle_of(str(ROOT / switched)) if switched else "")
+              if args.oracle is None else args.oracle)
     entry = {
         "label": args.label, "method": args.method, "oracle": bool(oracle), "oracle_reason": oracle or "",
         "checkpoint": checkpoint, "weights_sha256": policy["weights_sha256"],
@@ -110,6 +117,8 @@ def add(args) -> int:
     }
     if lift:
         entry["lift_steps"] = lift
+    if switched:
+        entry["switched_checkpoint"], entry["switched_sha256"] = switched, switched_sha
     if args.group:
         entry["group"] = args.group
     if args.train_seed is not None:
@@ -137,17 +146,22 @@ def check(args) -> int:
             problems.append(f"{name}: the summary's policy sha256 is not the entry's")
         if lift_of(pol.get("checkpoint", ""))[1] != e.get("lift_steps", 0):
             problems.append(f"{name}: the summary's policy lift (--lift-steps) is not the entry's")
-        w = ROOT / e["checkpoint"]
-        if not w.exists():
-            problems.append(f"{name}: its checkpoint {e['checkpoint']} is not in the repository")
-        elif cli.weights_sha256(str(w)) != e["weights_sha256"]:
-            problems.append(f"{name}: {e['checkpoint']} has other weights than the ones measured")
+        if switched_of(pol.get("checkpoint", ""))[1] != e.get("switched_sha256", ""):
+            problems.append(f"{name}: the summary's switched checkpoint (--switched-checkpoint) is not the entry's")
+        for ck, sha in ((e["checkpoint"], e["weights_sha256"]), (e.get("switched_checkpoint"), e.get("switched_sha256"))):
+            if not ck:
+                continue
+            w = ROOT / ck
+            if not w.exists():
+                problems.append(f"{name}: its checkpoint {ck} is not in the repository")
+            elif cli.weights_sha256(str(w)) != sha:
+                problems.append(f"{name}: {ck} has other weights than the ones measured")
         if len(read_rollouts(ROOT / e["rollouts"])) != s["num_rollouts"]:
             problems.append(f"{name}: the rollouts do not give the summary's {s['num_rollouts']}")
         if finite(s["steerability_score"]) != e["steerability"]:
             problems.append(f"{name}: steerability {e['steerability']} is not the summary's")
         key = (e["weights_sha256"], e["protocol"], e["eval_seed"], e.get("layout_purpose"), e.get("noise_scale"),
-               e.get("lift_steps", 0))
+               e.get("lift_steps", 0), e.get("switched_sha256", ""))
         c = s.get("config") or {}
         key += (c.get("sources"), c.get("targets"), c.get("single_task"))     # the same grid
         score = (finite(s["steerability_score"]), finite(s.get("single_task_success")))
@@ -179,7 +193,9 @@ def table(index: dict, all_rows: bool = False) -> str:
     for e in shown:
         label = e["label"] + (" [oracle]" if e["oracle"] else "")
         rows.append(f"| [{label}]({Path(e['summary']).relative_to('docs').as_posix()}) | {e['method']} | "
-                    f"`{e['checkpoint']}` ({e['weights_sha256'][:12]}) | {e['protocol']}, {e['num_rollouts']:,} | "
+                    f"`{e['checkpoint']}` ({e['weights_sha256'][:12]})"
+                    + (f", after a switch `{e['switched_checkpoint']}` ({e['switched_sha256'][:12]})"
+                       if e.get("switched_checkpoint") else "") + f" | {e['protocol']}, {e['num_rollouts']:,} | "
                     + (f"{e['steerability']:.3f} ± {e['steerability_se']:.3f}" if e["steerability"] is not None else "—")
                     + f" | {e['single_task']:.2f} |")
     import steer_scores
@@ -284,6 +300,8 @@ def main(argv=None) -> int:
     a.add_argument("--method", required=True, help="how the checkpoint was made, in a few words")
     a.add_argument("--checkpoint", default="", help="where the measured checkpoint is kept, if it moved "
                    "since (its weights must be the measured ones; default: the summary's)")
+    a.add_argument("--switched-checkpoint", default="", help="where the checkpoint that answered after a switch "
+                   "(serve_policy.py --switched-checkpoint) is kept, if it moved")
     a.add_argument("--oracle", default=None, help="oracle reason (default: read from the checkpoint)")
     a.add_argument("--group", default="", help="the method this checkpoint is one training seed of "
                    "(default: '' = a single result)")

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 import steer_scores
-from eval_provenance import lift_of
+from eval_provenance import lift_of, switched_of
 from cli import UserError
 
 FORMAT, FORMAT_VERSION = "resteer-seed-report", 1
@@ -81,6 +81,7 @@ class Run:
     checkpoint: str
     oracle: str      # steer_scores.oracle_of reason, "" = none
     lift: int = 0    # serve_policy.py --lift-steps it was served with (0 = none)
+    switched: str = ""   # sha256 of serve_policy.py --switched-checkpoint ("" = none)
 
 
 def load_run(path: str) -> Run:
@@ -88,9 +89,9 @@ def load_run(path: str) -> Run:
     pol = (s.get("provenance") or {}).get("policy") or {}
     if not pol.get("weights_sha256"):
         raise UserError(f"{path} has no provenance (policy weights sha256): cannot tell which checkpoint it measured")
-    ck = steer_scores.summary_checkpoint(s)   # or its committed copy: the oracle is read from its config
     return Run(path, s, steer_scores.cell_rates(s, path) or {}, pol["weights_sha256"], steer_scores.checkpoint_of(s),
-               steer_scores.oracle_of(ck) if ck else "", lift_of(pol.get("checkpoint", ""))[1])
+               steer_scores.summary_oracle(s), lift_of(pol.get("checkpoint", ""))[1],
+               switched_of(pol.get("checkpoint", ""))[1])
 
 
 def protocol_of(s: dict) -> dict:
@@ -119,11 +120,11 @@ def check_compatible(runs: list[Run]) -> dict:
 
 def check_distinct(label: str, runs: list[Run]) -> None:
     seen: dict = {}
-    for r in runs:
-        if r.sha in seen:
-            raise UserError(f"{label}: {seen[r.sha]} and {r.path} measured the same weights ({r.sha[:12]}): "
-                            "not two training seeds")
-        seen[r.sha] = r.path
+    for r in runs:   # served with --switched-checkpoint: the pair of weights
+        if (r.sha, r.switched) in seen:
+            raise UserError(f"{label}: {seen[r.sha, r.switched]} and {r.path} measured the same weights "
+                            f"({r.sha[:12]}{' + ' + r.switched[:12] if r.switched else ''}): not two training seeds")
+        seen[r.sha, r.switched] = r.path
 
 
 # ---------------------------------------------------------------------------- numbers
@@ -176,6 +177,7 @@ def method_stats(runs: list[Run], single: list[Run] | None = None) -> dict:
     oracles = [r.oracle for r in runs]
     return {"seeds": len(runs), "summaries": [r.path for r in runs], "weights_sha256": [r.sha for r in runs],
             "checkpoints": [r.checkpoint for r in runs],
+            **({"switched_sha256": [r.switched for r in runs]} if any(r.switched for r in runs) else {}),
             "steerability": over([score(r) for r in runs]),
             "single_task": single_task(single or runs), "single_task_from": "single" if single else "grid",
             "oracle": next((o for o in oracles if o), ""), "oracle_per_seed": oracles,
@@ -279,11 +281,11 @@ def main(args: Args) -> int:
         if bad:
             raise UserError(f"{bad[0]} has no j != i cells (a single-task summary? give those with --single)")
         for i, (r, s) in enumerate(zip(g, single_runs.get(label, []))):
-            if r.sha != s.sha:
+            if (r.sha, r.switched) != (s.sha, s.switched):
                 raise UserError(f"{label} seed {i}: {s.path} measured other weights than {r.path}")
     shared = {}
     for (a, ga), (b, gb) in ((x, y) for i, x in enumerate(runs) for y in runs[i + 1:]):
-        for r in set((x.sha, x.lift) for x in ga) & set((x.sha, x.lift) for x in gb):   # served alike, too
+        for r in set((x.sha, x.lift, x.switched) for x in ga) & set((x.sha, x.lift, x.switched) for x in gb):   # served alike, too
             shared.setdefault(r[0], (a, b))
     for sha, (a, b) in shared.items():
         print(f"seed_report: {a} and {b} share a checkpoint ({sha[:12]})", file=sys.stderr)

@@ -34,6 +34,11 @@ camera frames are served; plain, replayed or badly signed ones are refused and c
 open, straight up 2.5 cm per step, LIFT_ACTION), then the policy answers as usual; it needs no state or
 task knowledge (without it the policy often stays on the old task's object: docs/results/switch_lift.md).
 The announcement's checkpoint then ends in {"lift_steps":N}, so evaluations record it.
+--switched-checkpoint DIR (local backend): from a switch on (an observation whose instruction_step > 0),
+this checkpoint answers instead of --checkpoint; plain rollouts never see it. Serve the base before any
+switch and a refined policy after: plain-task skill is the base's by construction. Stateless like the rest:
+the observation says whether its episode has switched. The announcement ends in
+{"switched_checkpoint":DIR,"switched_sha256":...}, so evaluations and the results index record both.
 A checkpoint trained with a switch input (tools/train_bc.py --switch-steps) gets it from each observation's
 step and instruction_step (policy/model.py model_features): nothing to configure here.
 """
@@ -82,6 +87,7 @@ class Args:
     answer: str = "all"            # all | initial (only under the reset's instruction) | switched (only after a switch): share envs with another responder, e.g. tools/expert.py --answer switched
     gather_ms: float = 0.0         # wait up to this long after an observation for others to batch with (lock-step evaluation: more rows per call, less CPU; 0 = answer at once, for real time)
     lift_steps: int = 0            # after a switch, first this many steps of LIFT_ACTION, then the policy (end-effector-delta policies; 0 = off)
+    switched_checkpoint: str = ""  # local backend: this checkpoint answers from a switch on (instruction_step > 0); "" = --checkpoint throughout
     auth_key: str = ""             # shared key file (chmod 600): sign chunks and events, serve only signed observations and frames ("" = no authentication; docs/deploy.md)
 
     def check(self) -> None:
@@ -100,6 +106,10 @@ class Args:
         else:
             cli.in_range("--port", self.port, 1, 65535)
             load_map(self.openpi_map)
+        if self.switched_checkpoint:
+            if self.backend != "local" or self.policy:
+                raise UserError("--switched-checkpoint goes with a local --checkpoint (backend local)")
+            cli.checkpoint("--switched-checkpoint", self.switched_checkpoint)
         cli.positive("--openpi-timeout-s", self.openpi_timeout_s)
         cli.nonneg("--camera-timeout-s", self.camera_timeout_s)
         cli.nonneg("--n-execute", self.n_execute)
@@ -131,8 +141,14 @@ def policy_info(args: Args) -> policy_info_t:
         m.weights_sha256 = policy_api.source_sha256(args.policy)
     else:
         m.checkpoint, m.weights_sha256 = f"openpi://{args.host}:{args.port}", ""
-    if args.lift_steps:   # part of what answers: recorded by evaluations, and not the same policy as without
-        m.checkpoint += " " + json.dumps({"lift_steps": args.lift_steps}, separators=(",", ":"))
+    serving = {}   # part of what answers: recorded by evaluations, and not the same policy as without
+    if args.lift_steps:
+        serving["lift_steps"] = args.lift_steps
+    if args.switched_checkpoint:
+        serving["switched_checkpoint"] = cli.checkpoint("--switched-checkpoint", args.switched_checkpoint)
+        serving["switched_sha256"] = cli.weights_sha256(args.switched_checkpoint)
+    if serving:
+        m.checkpoint += " " + json.dumps(serving, separators=(",", ":"))
     m.noise_scale, m.n_execute, m.seed = float(args.noise_scale), int(args.n_execute), int(args.seed)
     m.answer, m.code_commit = args.answer, cli.code_commit()
     return m
@@ -295,8 +311,9 @@ ERRORS_SAID = 100       # the first errors each get a line (and an ERROR event);
 
 
 class Server:
-    def __init__(self, args: Args, bus: Bus, backend):
+    def __init__(self, args: Args, bus: Bus, backend, switched=None):
         self.args, self.bus, self.backend = args, bus, backend
+        self.switched = switched or backend   # --switched-checkpoint: answers episodes that have switched
         self.pending: dict = {}       # (sim, env, episode) -> (latest observation needing a chunk, arrival time)
         self.requests: list = []      # (sample request, arrival time), answered once its frames are here
         self.reported: set = set()    # (sim, env, episode, what): errors said once per episode
@@ -395,18 +412,29 @@ class Server:
                    + ("using the newest earlier frames" if stale else "skipped (check the sim's --cameras)"))
         return True if stale else None
 
+    def backend_of(self, o):
+        """The backend that answers observation o: --switched-checkpoint's once its episode has switched."""
+        return self.switched if o.instruction_step > 0 else self.backend
+
     def infer(self, obs: list) -> list:
-        """(observation, chunk) for those served; bad rows are reported, an outage keeps the rest pending."""
+        """(observation, chunk) for those served, one batch per backend; bad rows are reported, an
+        outage keeps the rest pending."""
+        if self.switched is not self.backend:
+            groups = [[o for o in obs if self.backend_of(o) is b] for b in (self.backend, self.switched)]
+            return [x for g, b in zip(groups, (self.backend, self.switched)) if g for x in self.infer_with(b, g)]
+        return self.infer_with(self.backend, obs)
+
+    def infer_with(self, backend, obs: list) -> list:
         seeds = [row_seed(self.args.seed, o) for o in obs]
-        if getattr(self.backend, "batched", True):
+        if getattr(backend, "batched", True):
             try:
-                return list(zip(obs, self.backend.chunks(obs, seeds)))
+                return list(zip(obs, backend.chunks(obs, seeds)))
             except Exception:  # a bad row (ValueError, or whatever a hostile observation causes): find it, serve the rest
                 pass
         good = []
         for i, o in enumerate(obs):
             try:
-                good.append((o, self.backend.chunks([o], [seeds[i]])[0]))
+                good.append((o, backend.chunks([o], [seeds[i]])[0]))
                 self.down = None
             except ValueError as e:
                 self.error(o, getattr(e, "what", "obs"), f"env {o.sim_id}/{o.env_id} step {o.step}: {e}")
@@ -464,7 +492,7 @@ class Server:
         try:
             if not 1 <= r.n_samples <= 4096 or not 1 <= r.n_instructions <= 256:
                 raise ValueError(f"n_samples {r.n_samples} / n_instructions {r.n_instructions} out of range")
-            a = self.backend.samples(r.observation, list(r.instructions), r.n_samples, r.seed)
+            a = self.backend_of(r.observation).samples(r.observation, list(r.instructions), r.n_samples, r.seed)
             rep.horizon, rep.dim = a.shape[2], a.shape[3]
             rep.actions = a.astype(np.float32).ravel().tolist()
             rep.n_values = len(rep.actions)
@@ -504,7 +532,15 @@ def main(args: Args) -> int:
     args = replace(args, n_execute=args.n_execute or getattr(backend, "n_execute", 5))
     if args.lift_steps and getattr(backend, "action_space", action_chunk_t.EEF_DELTA) != action_chunk_t.EEF_DELTA:
         raise UserError("--lift-steps needs an end-effector-delta policy (this one sends joint velocities)")
-    srv = Server(args, bus, backend)
+    switched = None
+    if args.switched_checkpoint:
+        if args.backend != "local":
+            raise UserError("--switched-checkpoint goes with a local --checkpoint (backend local)")
+        switched = LocalBackend(args.switched_checkpoint, args.threads, args.noise_scale)
+        if switched.action_space != backend.action_space:
+            raise UserError(f"--switched-checkpoint {args.switched_checkpoint} sends another action space than "
+                            f"--checkpoint {args.checkpoint}")
+    srv = Server(args, bus, backend, switched)
     info = policy_info(args)
     bus.on_warning = srv.on_bus_warning   # undecodable messages, failed handlers: an ERROR event each (rate-limited)
     bus.subscribe_raw(OBS, srv.on_obs_raw, 10000)   # with --auth-key: verified, then the inner bytes

@@ -104,8 +104,7 @@ def plots(summary: dict, out_dir: str, label: str = "") -> list[str]:
                                 for k in steps] for tg in tasks])
     paths = []
 
-    ck = summary_checkpoint(summary)
-    if not label and ck and oracle_of(ck):
+    if not label and summary_oracle(summary):
         label = "policy [oracle]"   # the summary names its checkpoint (provenance)
     who = f"{label}: " if label else ""
     box = "red box: target = source (j = i, no real switch)"
@@ -347,6 +346,18 @@ def checkpoint_of(summary: dict) -> str:
     return ""
 
 
+def summary_oracle(summary: dict) -> str:
+    """oracle_of the checkpoint a summary measured, or of the one that answered after a switch
+    (serve_policy.py --switched-checkpoint), "" if neither used an oracle or neither is here."""
+    from pathlib import Path
+    from eval_provenance import switched_of
+    ck = summary_checkpoint(summary)
+    switched = switched_of(((summary.get("provenance") or {}).get("policy") or {}).get("checkpoint", ""))[0]
+    root = Path(__file__).resolve().parents[1]
+    after = next((str(p) for p in ((Path(switched), root / switched) if switched else ()) if p.exists()), "")
+    return (oracle_of(ck) if ck else "") or (oracle_of(after) if after else "")
+
+
 def summary_checkpoint(summary: dict) -> str:
     """The checkpoint a summary measured, as found on this machine: the one it names if that exists (as
     is or in the repository), else the committed one with the same weights (docs/results/index.json:
@@ -482,8 +493,7 @@ def main(args: Args) -> int:
         s = load_summary(p)
         loaded.append(s)
         rates.append(cell_rates(s, p))
-        ck = ck or summary_checkpoint(s)
-        oracles.append(oracle_of(ck) if ck else "")
+        oracles.append(oracle_of(ck) if ck else summary_oracle(s))
     print(compare(loaded, names, rates, oracles))
     if args.plot:
         labels, notes = oracle_labels(names, oracles)
