@@ -84,13 +84,16 @@ def test_base_before_switch_serves_the_base_until_the_switch_in_evaluations_only
     import srbc
     out = tmp_path / "o"
     q = resteer_loop.resolve(resteer_loop.Args(preset="quick", out=str(out)))
-    assert "--switched-checkpoint" not in srbc.policy_command(resteer_loop.eval_policy(q, "u", out, "srbc"), "ck")
+    sa, before = resteer_loop.eval_policy(q, "u", out, "srbc")
+    assert "--switched-checkpoint" not in srbc.policy_command(sa, "ck", before)
     c = resteer_loop.resolve(resteer_loop.Args(preset="quick", out=str(out), base_before_switch=1, lift_steps=8))
-    cmd = srbc.policy_command(resteer_loop.eval_policy(c, "u", out, "srbc"), "ck")
+    sa, before = resteer_loop.eval_policy(c, "u", out, "srbc")
+    cmd = srbc.policy_command(sa, "ck", before)
     assert cmd[cmd.index("--checkpoint") + 1] == str((out / "base" / "policy").resolve())
     assert cmd[cmd.index("--switched-checkpoint") + 1] == "ck" and cmd[cmd.index("--lift-steps") + 1] == "8"
     assert cmd[cmd.index("--lcm-url") + 1] == "u"
-    base = srbc.policy_command(resteer_loop.eval_policy(c, "u", out, "base"), "ck")
+    sa, before = resteer_loop.eval_policy(c, "u", out, "base")
+    base = srbc.policy_command(sa, "ck", before)
     assert "--switched-checkpoint" not in base and base[base.index("--checkpoint") + 1] == "ck"   # the base alone
     assert "--switched-checkpoint" not in srbc.policy_command(resteer_loop.srbc_args(c, out, "sim"), "ck")  # collection
     with pytest.raises(UserError, match="--base-before-switch"):

@@ -149,8 +149,7 @@ def main(args: Args) -> int:
         print(f"compare: shard {args.shard} done: {', '.join(str(out / x) for x in labels)}; join the shards with "
               f"tools/merge_eval.py", file=sys.stderr)
         return 0
-    oracles = [steer_scores.oracle_of(cli.checkpoint("--checkpoints", c))
-               or (steer_scores.oracle_of(cli.checkpoint("--checkpoints", a)) if a else "") for c, a in zip(ckpts, switched)]
+    oracles = [steer_scores.served_oracle(cli.checkpoint("--checkpoints", c), a) for c, a in zip(ckpts, switched)]
     rates = [steer_scores.cell_rates(s, str(out / x / "summary.json")) for s, x in zip(summaries, labels)]
     shown, notes = steer_scores.oracle_labels(labels, oracles)
     for s, x, lab in zip(summaries, labels, shown):   # evaluate.py drew them without the [oracle] label

@@ -277,15 +277,12 @@ def srbc_args(c: dict, out: Path, sim_id: str) -> srbc.Args:
                      lift_steps=c["lift_steps"] if c["srbc_policy"] == "serve" else 0)   # the expert needs no lift
 
 
-def eval_policy(c: dict, url: str, out: Path, label: str) -> srbc.Args:
-    """How an evaluation's policy is served: with the lift, and with --base-before-switch the base answering
-    until the switch (the stage's checkpoint after it)."""
-    if not c["base_before_switch"] or label == "base":
-        return srbc.Args(lcm_url=url, lift_steps=c["lift_steps"])
-    base = shlex.quote(str((out / "base" / "policy").resolve()))
-    return srbc.Args(lcm_url=url, policy="{python} tools/serve_policy.py --checkpoint " + base
-                     + " --switched-checkpoint {checkpoint} --lcm-url {lcm_url} --gather-ms 10 --noise-scale 0.5"
-                     + (f" --lift-steps {c['lift_steps']}" if c["lift_steps"] else ""))
+def eval_policy(c: dict, url: str, out: Path, label: str) -> tuple[srbc.Args, str]:
+    """How an evaluation's policy is served (srbc.start_policy's arguments and its before): with the lift,
+    and with --base-before-switch the base answering until the switch (the stage's checkpoint after it)."""
+    gated = c["base_before_switch"] and label != "base"
+    return (srbc.Args(lcm_url=url, lift_steps=c["lift_steps"]),
+            str((out / "base" / "policy").resolve()) if gated else "")
 
 
 def control_args(c: dict, out: Path) -> srbc.Args:
@@ -380,7 +377,8 @@ class Loop:
 
         def run():
             url = self.bus()
-            pol = srbc.start_policy(eval_policy(c, url, self.out, label), str(ckpt), d / "policy.log")
+            sa, before = eval_policy(c, url, self.out, label)
+            pol = srbc.start_policy(sa, str(ckpt), d / "policy.log", before)
             try:
                 evaluate.main(evaluate.Args(out=str(d), quick=bool(c["eval_quick"]), sources=c["eval_sources"],
                                             targets=c["eval_targets"], switch_steps=c["eval_steps"],

@@ -101,7 +101,7 @@ def add(args) -> int:
     if switched and (not (ROOT / switched).exists() or cli.weights_sha256(str(ROOT / switched)) != switched_sha):
         raise UserError(f"{src}/summary.json: its switched checkpoint {switched} is not here with the weights measured")
     import steer_scores
-    oracle = (steer_scores.oracle_of(checkpoint) or (steer_scores.oracle_of(str(ROOT / switched)) if switched else "")
+    oracle = (steer_scores.served_oracle(checkpoint, str(ROOT / switched) if switched else "")
               if args.oracle is None else args.oracle)
     entry = {
         "label": args.label, "method": args.method, "oracle": bool(oracle), "oracle_reason": oracle or "",

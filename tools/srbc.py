@@ -302,21 +302,24 @@ def select(args: Args) -> dict:
 
 
 # ---------------------------------------------------------------------------- 2. collection
-def policy_command(args: Args, checkpoint: str) -> list[str]:
-    """The policy process's command line (--policy serve or a command template) for this checkpoint."""
+def policy_command(args: Args, checkpoint: str, before: str = "") -> list[str]:
+    """The policy process's command line (--policy serve or a command template) for this checkpoint;
+    before (serve only): a checkpoint that answers until the switch, this one after it (--switched-checkpoint)."""
     if args.policy != "serve":
         return shlex.split(args.policy.format(checkpoint=checkpoint, lcm_url=args.lcm_url, python=sys.executable))
-    cmd = [sys.executable, str(ROOT / "tools" / "serve_policy.py"), "--checkpoint", checkpoint,
+    cmd = [sys.executable, str(ROOT / "tools" / "serve_policy.py"), "--checkpoint", before or checkpoint,
            "--lcm-url", args.lcm_url, "--gather-ms", "10", "--noise-scale", repr(args.collect_noise)]
-    return cmd + (["--lift-steps", str(args.lift_steps)] if args.lift_steps else [])
+    return (cmd + (["--lift-steps", str(args.lift_steps)] if args.lift_steps else [])
+            + (["--switched-checkpoint", checkpoint] if before else []))
 
 
-def start_policy(args: Args, checkpoint: str, log: Path):
-    """The round's policy process (None for --policy bus), once it says it is serving."""
+def start_policy(args: Args, checkpoint: str, log: Path, before: str = ""):
+    """The round's policy process (None for --policy bus), once it says it is serving (before: policy_command's)."""
     if args.policy == "bus":
         return None
     # the process runs in the repository root; a run directory means its policy/
-    cmd = policy_command(args, str(Path(cli.checkpoint("--collect-checkpoint", checkpoint)).resolve()))
+    cmd = policy_command(args, str(Path(cli.checkpoint("--collect-checkpoint", checkpoint)).resolve()),
+                         str(Path(before).resolve()) if before else "")
     log.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "w") as lf:
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=lf, cwd=ROOT)

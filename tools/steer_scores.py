@@ -346,16 +346,21 @@ def checkpoint_of(summary: dict) -> str:
     return ""
 
 
+def served_oracle(checkpoint: str, switched: str = "") -> str:
+    """oracle_of what answered: the checkpoint, or the one that answered after a switch (serve_policy.py
+    --switched-checkpoint; "" = none), whichever used an oracle ("" if neither)."""
+    return (oracle_of(checkpoint) if checkpoint else "") or (oracle_of(switched) if switched else "")
+
+
 def summary_oracle(summary: dict) -> str:
-    """oracle_of the checkpoint a summary measured, or of the one that answered after a switch
-    (serve_policy.py --switched-checkpoint), "" if neither used an oracle or neither is here."""
+    """served_oracle of a summary's checkpoints, as found on this machine (summary_checkpoint; the
+    switched one as named, as is or in the repository)."""
     from pathlib import Path
     from eval_provenance import switched_of
-    ck = summary_checkpoint(summary)
     switched = switched_of(((summary.get("provenance") or {}).get("policy") or {}).get("checkpoint", ""))[0]
     root = Path(__file__).resolve().parents[1]
     after = next((str(p) for p in ((Path(switched), root / switched) if switched else ()) if p.exists()), "")
-    return (oracle_of(ck) if ck else "") or (oracle_of(after) if after else "")
+    return served_oracle(summary_checkpoint(summary), after)
 
 
 def summary_checkpoint(summary: dict) -> str:
