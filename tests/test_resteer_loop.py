@@ -55,38 +55,55 @@ def test_srbc_recipe_and_seed_flags_build_the_srbc_args(tmp_path):
     assert not out.exists()
 
 
-def test_lift_steps_serves_the_collection_and_is_part_of_the_configuration(tmp_path):
+def test_lift_steps_serve_evaluations_and_collection_separately_and_are_part_of_the_configuration(tmp_path):
     import srbc
     out = tmp_path / "o"
-    q = resteer_loop.srbc_args(resteer_loop.resolve(resteer_loop.Args(preset="quick", out=str(out))), out, "sim")
-    assert q.lift_steps == 0 and "--lift-steps" not in srbc.policy_command(q, "ck")     # off in every preset
-    c = resteer_loop.resolve(resteer_loop.Args(preset="quick", out=str(out), lift_steps=8))
+    q = resteer_loop.resolve(resteer_loop.Args(preset="quick", out=str(out)))
+    assert resteer_loop.srbc_args(q, out, "sim").lift_steps == 0            # quick / full: collected without it
+    assert "--lift-steps" not in srbc.policy_command(resteer_loop.srbc_args(q, out, "sim"), "ck")
+    for label in ("base", "srbc"):                                          # ... and every evaluation served with it
+        cmd = srbc.policy_command(*resteer_loop.eval_policy(q, "u", out, label)[:1], "ck")
+        assert cmd[cmd.index("--lift-steps") + 1] == "8"
+    assert resteer_loop.resolve(resteer_loop.Args(preset="full"))["lift_steps"] == 8
+    c = resteer_loop.resolve(resteer_loop.Args(preset="quick", out=str(out), collect_lift_steps=6, lift_steps=0))
     cmd = srbc.policy_command(resteer_loop.srbc_args(c, out, "sim"), "ck")
-    assert cmd[cmd.index("--lift-steps") + 1] == "8" and cmd[cmd.index("--checkpoint") + 1] == "ck"
-    with pytest.raises(UserError, match="--lift-steps"):
-        resteer_loop.Args(preset="quick", out=str(out), lift_steps=41).check()
+    assert cmd[cmd.index("--lift-steps") + 1] == "6" and cmd[cmd.index("--checkpoint") + 1] == "ck"
+    assert "--lift-steps" not in srbc.policy_command(resteer_loop.eval_policy(c, "u", out, "srbc")[0], "ck")
+    for flag in ("lift_steps", "collect_lift_steps"):
+        with pytest.raises(UserError, match="--" + flag.replace("_", "-")):
+            resteer_loop.Args(preset="quick", out=str(out), **{flag: 41}).check()
     for policy, lift in (("bus", 8), ("serve", 41)):     # srbc.py itself: serve only, at most 40 steps
         with pytest.raises(UserError, match="--lift-steps"):
             srbc.Args(out=str(out), eval=str(resteer_loop.ROOT / "docs/results/quick/SteerGen_more20k_s0"),
                       init=str(resteer_loop.ROOT / "ckpt/base/policy"), policy=policy, lift_steps=lift).check()
-    smoke = resteer_loop.resolve(resteer_loop.Args(preset="smoke", out=str(out), lift_steps=8))
+    smoke = resteer_loop.resolve(resteer_loop.Args(preset="smoke", out=str(out), collect_lift_steps=8))
+    assert smoke["lift_steps"] == 0 and smoke["base_before_switch"] == 0    # smoke: every policy served alone
     assert resteer_loop.srbc_args(smoke, out, "sim").lift_steps == 0      # the scripted expert collects there
-    # a run saved before the option existed ran without the lift: resuming it with one is refused
-    old = resteer_loop.resolve(resteer_loop.Args(preset="quick"))
-    del old["lift_steps"]
     out.mkdir()
+    # a run saved before the options existed ran without the lift: resuming it with the preset's is refused,
+    # with what differs; with its values it resumes
+    old = resteer_loop.resolve(resteer_loop.Args(preset="quick", lift_steps=0))
+    del old["lift_steps"], old["collect_lift_steps"]
     (out / "config.json").write_text(json.dumps(old))
-    with pytest.raises(UserError, match="another configuration"):
-        resteer_loop.main(resteer_loop.Args(preset="quick", out=str(out), lift_steps=8))
+    with pytest.raises(UserError, match="another configuration .*lift_steps 0 there, 8 here"):
+        resteer_loop.main(resteer_loop.Args(preset="quick", out=str(out)))
+    # one saved when --lift-steps served the collection too: it resumes with the collection lifted as well
+    both = resteer_loop.resolve(resteer_loop.Args(preset="quick", lift_steps=8, collect_lift_steps=8))
+    del both["collect_lift_steps"]
+    (out / "config.json").write_text(json.dumps(both))
+    with pytest.raises(UserError, match="collect_lift_steps 8 there, 0 here"):
+        resteer_loop.main(resteer_loop.Args(preset="quick", out=str(out)))
 
 
 def test_base_before_switch_serves_the_base_until_the_switch_in_evaluations_only(tmp_path):
     import srbc
     out = tmp_path / "o"
-    q = resteer_loop.resolve(resteer_loop.Args(preset="quick", out=str(out)))
+    q = resteer_loop.resolve(resteer_loop.Args(preset="quick", out=str(out), base_before_switch=0))
     sa, before = resteer_loop.eval_policy(q, "u", out, "srbc")
     assert "--switched-checkpoint" not in srbc.policy_command(sa, "ck", before)
-    c = resteer_loop.resolve(resteer_loop.Args(preset="quick", out=str(out), base_before_switch=1, lift_steps=8))
+    for preset in ("smoke", "quick", "full"):                   # gated in quick and full, the product's recipe
+        assert resteer_loop.resolve(resteer_loop.Args(preset=preset))["base_before_switch"] == (preset != "smoke")
+    c = resteer_loop.resolve(resteer_loop.Args(preset="quick", out=str(out)))
     sa, before = resteer_loop.eval_policy(c, "u", out, "srbc")
     cmd = srbc.policy_command(sa, "ck", before)
     assert cmd[cmd.index("--checkpoint") + 1] == str((out / "base" / "policy").resolve())
@@ -98,12 +115,12 @@ def test_base_before_switch_serves_the_base_until_the_switch_in_evaluations_only
     assert "--switched-checkpoint" not in srbc.policy_command(resteer_loop.srbc_args(c, out, "sim"), "ck")  # collection
     with pytest.raises(UserError, match="--base-before-switch"):
         resteer_loop.Args(preset="quick", out=str(out), base_before_switch=2).check()
-    old = resteer_loop.resolve(resteer_loop.Args(preset="quick"))   # a run saved before the option: ran without it
+    old = resteer_loop.resolve(resteer_loop.Args(preset="quick", base_before_switch=0))   # saved before the option
     del old["base_before_switch"]
     out.mkdir()
     (out / "config.json").write_text(json.dumps(old))
-    with pytest.raises(UserError, match="another configuration"):
-        resteer_loop.main(resteer_loop.Args(preset="quick", out=str(out), base_before_switch=1))
+    with pytest.raises(UserError, match="another configuration .*base_before_switch 0 there, 1 here"):
+        resteer_loop.main(resteer_loop.Args(preset="quick", out=str(out)))
 
 
 def test_smoke_loop_end_to_end_then_rerun_skips_everything(tmp_path, capsys):

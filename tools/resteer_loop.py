@@ -24,10 +24,12 @@ paired difference to it (extra steps alone raise a SteerGen policy not yet conve
 (CAST-style: the selected bridges cut to their first --snippet-frames frames, fine-tuned from base
 on demos:1,cast:3) · eval/cmi ·
 with --sg-random 1 also a random SteerGen subset of the same size (H3) · --lift-steps N serves every
-evaluation and the SRBC collection with tools/serve_policy.py's fixed release-and-lift for N steps after each
-switch (0 in every preset; docs/results/switch_lift.md) · --base-before-switch 1 serves every evaluation
-but the base's with the base until the switch and the stage's checkpoint after it (serve_policy.py
---switched-checkpoint: plain rollouts are the base's; 0 in every preset; docs/results/full_protocol.md) · results (results.md:
+evaluation (the base's too) with tools/serve_policy.py's fixed release-and-lift for N steps after each switch
+(docs/results/switch_lift.md), --collect-lift-steps N the served SRBC collection · --base-before-switch 1
+serves every evaluation but the base's with the base until the switch and the stage's checkpoint after it
+(serve_policy.py --switched-checkpoint: plain rollouts are the base's; docs/results/full_protocol.md).
+Quick and full serve their evaluations the way that met the full-protocol target: lift 8, the base until the
+switch (smoke: neither), the SRBC collection without the lift · results (results.md:
 scores ± SE, single-task success (j = i, k = 0), CMI, curves, figures, stage wall times, Pearson r of CMI vs
 steerability with a scatter plot). Base and SRBC are evaluated with --eval-repeats rollouts per
 cell, the side checkpoints (SteerGen, the control, CAST-style, random subset) with --side-repeats. A stage
@@ -85,7 +87,11 @@ QUICK = dict(tasks="all", per_task=10, hidden=256, layers=3, batch=256, base_ste
              # 3 training seeds); against SteerGen fine-tuned as long it helps only once SteerGen has converged
              # (docs/results/srbc_rounds.md, srbc_converged.md)
              srbc_band="0.1:0.9", srbc_attempts=20, srbc_batch=4, srbc_give_up=4, srbc_weights="1:3:4",
-             srbc_prefix="drop", steps_control=1, lift_steps=0, base_before_switch=0)
+             srbc_prefix="drop", steps_control=1,
+             # served as the recipe that met the full-protocol target (docs/results/full_protocol.md): the base
+             # until the switch, then lift 8 and the refined policy; collected without the lift (a lift-collected
+             # set scores lower served with the lift, docs/results/switch_lift.md)
+             lift_steps=8, base_before_switch=1, collect_lift_steps=0)
 PRESETS = {
     "smoke": dict(QUICK, tasks="open_middle_drawer,turn_on_stove", per_task=4, hidden=64, layers=2, batch=64,
                   base_steps=1500, ft_steps=300, srbc_steps=300, eval_quick=0, eval_sources="0,9", eval_targets="0,9",
@@ -93,7 +99,8 @@ PRESETS = {
                   cmi_low_fraction=1.0, sg_stride=25, sg_demo_pairs=2, srbc_band="0:1", srbc_attempts=8,
                   srbc_batch=4, srbc_max_rollouts=32, srbc_total=20, srbc_policy="expert", side_repeats=1,
                   extra_demos="turn_on_stove:2:500:1", srbc_order="config", srbc_give_up=0, srbc_weights="1:3:15",
-                  srbc_prefix="keep"),   # the paper's weights and labels; the expert never needs a give-up
+                  srbc_prefix="keep", lift_steps=0, base_before_switch=0),   # the paper's weights and labels
+                  # (the expert never needs a give-up), every policy served alone
     "quick": QUICK,
     # the bundled base's demos and steps; base and SRBC on the full protocol (20,000 rollouts each), the
     # side checkpoints (SteerGen, CAST-style, random subset) on the full grid with 2 repeats: <= 4 h here;
@@ -111,8 +118,9 @@ ROWS = {"base": "base", "steergen": "+SteerGen", "srbc": "+SteerGen+SRBC",
         "steergen_random": "+SteerGen (random subset)"}
 FULL_REPEAT_LABELS = ("base", "srbc")   # evaluated with --eval-repeats; the side checkpoints with --side-repeats
 # keys added after runs were published: an older run's config.json lacks them and resumes with this value
-# (None: the preset's)
-LATER_KEYS = {"steps_control": None, "lift_steps": 0, "base_before_switch": 0}
+# (None: the preset's; a function: of the saved configuration)
+LATER_KEYS = {"steps_control": None, "lift_steps": 0, "base_before_switch": 0,
+              "collect_lift_steps": lambda saved: saved.get("lift_steps", 0)}   # lift_steps served both, once
 CHOICES = dict(srbc_policy=("serve", "expert"), srbc_mix=("frame", "share"), srbc_init=("steergen", "base"),
                srbc_prefix=("keep", "drop"), srbc_order=("repeat", "config"))
 
@@ -166,7 +174,8 @@ class Args:
     srbc_prefix: str = ""          # SRBC episodes: keep the [0, k) source prefix or drop it (srbc --prefix)
     srbc_rounds: int = -1          # SRBC collect -> fine-tune rounds (srbc --rounds); the last round's is the row
     steps_control: int = -1        # 1: also the equal-steps control (SRBC's init, SRBC's steps, no SRBC set), evaluated
-    lift_steps: int = -1           # serve every evaluation and the SRBC collection with tools/serve_policy.py --lift-steps N (0 = off)
+    lift_steps: int = -1           # serve every evaluation with tools/serve_policy.py --lift-steps N (0 = off)
+    collect_lift_steps: int = -1   # serve the SRBC collection (srbc_policy serve) with --lift-steps N (0 = off)
     base_before_switch: int = -1   # 1: every evaluation but the base's serves the base until the switch, its checkpoint after (serve_policy.py --switched-checkpoint; 0 = off)
 
     def check(self) -> None:
@@ -186,6 +195,7 @@ class Args:
         cli.choice("--sg-random", c["sg_random"], (0, 1))
         cli.choice("--steps-control", c["steps_control"], (0, 1))
         cli.in_range("--lift-steps", c["lift_steps"], 0, 40)
+        cli.in_range("--collect-lift-steps", c["collect_lift_steps"], 0, 40)
         cli.choice("--base-before-switch", c["base_before_switch"], (0, 1))
         cli.task_list("--eval-sources", c["eval_sources"])
         cli.task_list("--eval-targets", c["eval_targets"])
@@ -274,7 +284,7 @@ def srbc_args(c: dict, out: Path, sim_id: str) -> srbc.Args:
                      train_lr=c["ft_lr"], train_warmup=min(200, c["srbc_steps"] // 5), train_batch=c["batch"],
                      step_limit=c["step_limit"], sims=sim_id, discover_s=1.0,
                      policy=EXPERT if c["srbc_policy"] == "expert" else "serve",
-                     lift_steps=c["lift_steps"] if c["srbc_policy"] == "serve" else 0)   # the expert needs no lift
+                     lift_steps=c["collect_lift_steps"] if c["srbc_policy"] == "serve" else 0)   # the expert needs no lift
 
 
 def eval_policy(c: dict, url: str, out: Path, label: str) -> tuple[srbc.Args, str]:
@@ -454,8 +464,9 @@ def report(loop: Loop, labels: list[str], link) -> str:
                    f"({'per-dataset shares' if cfg['srbc_mix'] == 'share' else 'per frame'}), prefix "
                    f"{cfg['srbc_prefix']}, {cfg['srbc_rounds']} round(s) of {cfg['srbc_steps']} steps; training "
                    f"seed {cfg['seed']} (srbc seed {cfg['seed'] + 1})."
-                   + (f" Policies served with --lift-steps {cfg['lift_steps']} (every evaluation, a served SRBC collection)."
-                      if cfg["lift_steps"] else "")
+                   + (f" Every evaluation served with --lift-steps {cfg['lift_steps']}." if cfg["lift_steps"] else "")
+                   + (f" The SRBC collection served with --lift-steps {cfg['collect_lift_steps']}."
+                      if cfg["collect_lift_steps"] and cfg["srbc_policy"] == "serve" else "")
                    + (" Every evaluation but the base's served the base until the switch and its checkpoint after it "
                       "(--base-before-switch: plain rollouts are the base's)." if cfg["base_before_switch"] else ""))
     lines = [f"# ReSteer loop results ({cfg['preset']} preset)", "", srbc_recipe, "",
@@ -499,8 +510,14 @@ def main(args: Args) -> int:
     out = Path(args.out or f"runs/resteer_{args.preset}")
     out.mkdir(parents=True, exist_ok=True)
     saved = json.loads((out / "config.json").read_text()) if (out / "config.json").exists() else None
-    if saved is not None and {**{k: cfg[k] if v is None else v for k, v in LATER_KEYS.items()}, **saved} != cfg:
-        raise UserError(f"{out} holds a ReSteer run with another configuration; use another --out")
+    if saved is not None:
+        saved = {**{k: cfg[k] if v is None else v(saved) if callable(v) else v for k, v in LATER_KEYS.items()},
+                 **saved}
+        if saved != cfg:
+            diff = ", ".join(f"{k} {saved.get(k)} there, {cfg.get(k)} here" for k in sorted(set(saved) | set(cfg))
+                             if saved.get(k) != cfg.get(k))
+            raise UserError(f"{out} holds a ReSteer run with another configuration ({diff}); use another --out "
+                            "or its values")
     write_json(out / "config.json", cfg)
     loop, c = Loop(args, cfg, out), cfg
     demos, sg = out / "demos.rsd.zst", out / "steergen"
