@@ -62,13 +62,15 @@ def test_lift_steps_serve_evaluations_and_collection_separately_and_are_part_of_
     assert resteer_loop.srbc_args(q, out, "sim").lift_steps == 0            # quick / full: collected without it
     assert "--lift-steps" not in srbc.policy_command(resteer_loop.srbc_args(q, out, "sim"), "ck")
     for label in ("base", "srbc"):                                          # ... and every evaluation served with it
-        cmd = srbc.policy_command(*resteer_loop.eval_policy(q, "u", out, label)[:1], "ck")
+        sa, before = resteer_loop.eval_policy(q, "u", out, label)
+        cmd = srbc.policy_command(sa, "ck", before)
         assert cmd[cmd.index("--lift-steps") + 1] == "8"
     assert resteer_loop.resolve(resteer_loop.Args(preset="full"))["lift_steps"] == 8
     c = resteer_loop.resolve(resteer_loop.Args(preset="quick", out=str(out), collect_lift_steps=6, lift_steps=0))
     cmd = srbc.policy_command(resteer_loop.srbc_args(c, out, "sim"), "ck")
     assert cmd[cmd.index("--lift-steps") + 1] == "6" and cmd[cmd.index("--checkpoint") + 1] == "ck"
-    assert "--lift-steps" not in srbc.policy_command(resteer_loop.eval_policy(c, "u", out, "srbc")[0], "ck")
+    sa, before = resteer_loop.eval_policy(c, "u", out, "srbc")
+    assert "--lift-steps" not in srbc.policy_command(sa, "ck", before)
     for flag in ("lift_steps", "collect_lift_steps"):
         with pytest.raises(UserError, match="--" + flag.replace("_", "-")):
             resteer_loop.Args(preset="quick", out=str(out), **{flag: 41}).check()
